@@ -1,0 +1,22 @@
+# Two fresh-machine entry points: `make demo` and `make test`. Both create .venv on first use.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+
+$(BIN)/companion: pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e '.[test]'
+	touch $@
+
+.PHONY: install demo test bench targets
+install: $(BIN)/companion
+
+demo: install
+	$(BIN)/companion fly --trajectory race --mode 1 --controller geometric --state truth
+
+test: install
+	$(BIN)/python -m pytest
+
+bench: install
+	$(BIN)/companion bench
