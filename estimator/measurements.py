@@ -37,8 +37,9 @@ class GnssFix:
     """A GNSS position fix.
 
     ``position``: antenna position in local ENU (m), (3,). ``sigma``: 1-σ ENU accuracy (m),
-    (3,), from GST where the receiver sends it, else from the fix quality. ``velocity``: ENU
-    velocity (m/s), (3,), where the receiver reports it (RMC/VTG speed + course), else None.
+    (3,), from GST where the receiver sends it, else from the fix quality. ``velocity``:
+    horizontal ENU velocity ``[east, north]`` (m/s), (2,), where the receiver reports it
+    (RMC/VTG speed over ground + course), else None; ``velocity_sigma`` its 1-σ per axis.
     ``lla``: the geodetic fix ``[lat, lon, h]`` (radians, m) it was converted from.
     """
 
