@@ -1,0 +1,39 @@
+"""What every controller consumes and produces.
+
+A controller maps (time, estimated state, trajectory) to a body-rate command; the Pilot and
+the experiment runners only see this protocol, so controllers are interchangeable.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from estimator import NavState
+
+from .trajectory import Trajectory
+
+
+@dataclass(frozen=True, slots=True)
+class RateCommand:
+    """Body rates (3,) FLU rad/s, mass-normalised collective thrust (m/s², along body +z)
+    and the reference angular acceleration (3,) rad/s² the rate loop may feed forward."""
+
+    t: float
+    body_rates: np.ndarray
+    thrust: float
+    angular_accel: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    ok: bool = True
+
+
+class Controller(Protocol):
+    """A trajectory-tracking controller at the control rate."""
+
+    name: str
+
+    def reset(self) -> None:
+        """Forget internal state (integrators, warm starts)."""
+
+    def update(self, t: float, state: NavState, trajectory: Trajectory) -> RateCommand:
+        """Command for time ``t`` given the state estimate valid at ``t``."""
