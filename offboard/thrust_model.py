@@ -30,7 +30,7 @@ class ThrustModel:
         if k < 1e-9:
             return y if np.ndim(y) else float(y)
         # Positive root of k u² + (1 - k) u - y = 0.
-        u = (-(1.0 - k) + np.sqrt((1.0 - k) ** 2 + 4.0 * k * y)) / (2.0 * k)
+        u = np.clip((-(1.0 - k) + np.sqrt((1.0 - k) ** 2 + 4.0 * k * y)) / (2.0 * k), 0.0, 1.0)
         return u if np.ndim(u) else float(u)
 
     @classmethod

@@ -1,0 +1,186 @@
+"""Lockstep experiments: world, FC, sensors, estimator and controller in one process on
+simulated time. Deterministic for a seed; nothing sleeps.
+
+The vehicle is handed over hovering at the trajectory's first point: during a pre-roll
+the controller flies on the true state while the estimator aligns and converges, then the
+trajectory starts (trajectory time 0) and, with ``state_source="ekf"``, the controller
+switches to the estimate. Metrics cover the trajectory itself, ``[0, duration]``.
+
+A measurement's ``t`` is re-stamped as a link would: arrival time minus the latency the
+estimator is configured with. With the configured latency equal to the sensor's, that is
+the true time of validity; with it set to zero the delay is left uncompensated.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from estimator import AttitudeSample, GnssFix, ImuSample, MagSample, NavState
+from offboard import Trajectory
+from offboard.control import Controller
+from offboard.stats import trajectory_statistics
+from offboard.thrust_model import ThrustModel
+
+from .metrics import pose_errors
+from .vehicle import SimConfig, SimVehicle
+
+
+@dataclass
+class FlightLog:
+    """Per control tick: ``t`` (N,) process time, ``tau`` (N,) trajectory time, truth
+    ``p``/``v`` (N, 3) and ``q`` (N, 4), estimate ``est_p``/``est_q`` (or None), commands
+    ``rates`` (N, 3) and ``thrust`` (N,) mass-normalised, and controller ``solve_ms`` (N,)."""
+
+    t: np.ndarray
+    tau: np.ndarray
+    p: np.ndarray
+    v: np.ndarray
+    q: np.ndarray
+    rates: np.ndarray
+    thrust: np.ndarray
+    solve_ms: np.ndarray
+    est_p: np.ndarray | None
+    est_v: np.ndarray | None
+    est_q: np.ndarray | None
+    crashed: bool
+    completed: bool
+    wall_s: float
+    measurements: dict[str, list] = field(default_factory=dict)
+    estimator_health: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class LockstepConfig:
+    control_rate_hz: float = field(default=100.0, metadata={"range": (10.0, 1000.0), "unit": "Hz"})
+    preroll_s: float = field(default=2.0, metadata={"range": (0.0, 60.0), "unit": "s"})
+    tail_s: float = field(default=0.5, metadata={"range": (0.0, 60.0), "unit": "s"})
+    # Keep raw measurements in the log (for plots and replay); costs memory on long runs.
+    keep_measurements: bool = True
+
+
+def _truth_nav(vehicle: SimVehicle) -> NavState:
+    s = vehicle.truth()
+    return NavState(t=s.t, p=s.p.copy(), v=s.v.copy(), q=s.q.copy(), omega=s.omega.copy())
+
+
+def _deliver(estimator, arrival: float, m, latency: dict[type, float]) -> None:
+    m = dataclasses.replace(m, t=arrival - latency.get(type(m), 0.0))
+    if isinstance(m, ImuSample):
+        estimator.add_imu(m)
+    elif isinstance(m, GnssFix):
+        estimator.add_gnss(m)
+    elif isinstance(m, MagSample):
+        estimator.add_mag(m)
+    elif isinstance(m, AttitudeSample):
+        estimator.add_attitude(m)
+
+
+def fly(
+    trajectory: Trajectory,
+    sim: SimConfig,
+    controller: Controller,
+    thrust_model: ThrustModel,
+    *,
+    estimator=None,
+    estimator_latency: dict[type, float] | None = None,
+    state_source: str = "truth",
+    seed: int = 0,
+    config: LockstepConfig = LockstepConfig(),
+) -> FlightLog:
+    """Fly ``trajectory`` in lockstep and return the log.
+
+    ``estimator``: an ``estimator.Estimator`` fed with every measurement (required for
+    ``state_source="ekf"``); ``estimator_latency``: latency per measurement type that the
+    estimator is told (re-stamping, see the module docstring).
+    """
+    if state_source not in ("truth", "ekf"):
+        raise ValueError(f"state_source must be 'truth' or 'ekf', not {state_source!r}")
+    if state_source == "ekf" and estimator is None:
+        raise ValueError("state_source='ekf' needs an estimator")
+    latency = estimator_latency or {}
+    wall0 = time.perf_counter()
+    start = trajectory.sample(0.0)
+    vehicle = SimVehicle(sim, seed=seed, position=tuple(start.p[0]), yaw=float(start.yaw[0]), hovering=True)
+    controller.reset()
+
+    tick = 1.0 / config.control_rate_hz
+    n = int(np.ceil((config.preroll_s + trajectory.duration + config.tail_s) / tick)) + 1
+    t_log = np.zeros(n)
+    p_log, v_log, rates_log = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
+    q_log = np.zeros((n, 4))
+    thrust_log, solve_log = np.zeros(n), np.zeros(n)
+    est_p = np.full((n, 3), np.nan) if estimator is not None else None
+    est_v = np.full((n, 3), np.nan) if estimator is not None else None
+    est_q = np.full((n, 4), np.nan) if estimator is not None else None
+    kept: dict[str, list] = {"imu": [], "gnss": [], "mag": [], "attitude": []}
+    kinds = {ImuSample: "imu", GnssFix: "gnss", MagSample: "mag", AttitudeSample: "attitude"}
+    mass = sim.vehicle.mass
+    crashed = False
+    k_end = n
+    for k in range(n):
+        t = k * tick
+        for arrival, m in vehicle.advance(t):
+            if estimator is not None:
+                _deliver(estimator, arrival, m, latency)
+            if config.keep_measurements and not isinstance(m, ImuSample):
+                kept[kinds[type(m)]].append(m)
+        truth = _truth_nav(vehicle)
+        tau = t - config.preroll_s
+        est = None
+        if estimator is not None:
+            est = estimator.state_at(t)
+            if est is not None:
+                est_p[k], est_v[k], est_q[k] = est.p, est.v, est.q
+        use_est = state_source == "ekf" and tau >= 0.0
+        if use_est and est is None:
+            raise RuntimeError("estimator not aligned after the pre-roll; lengthen preroll_s")
+        state = est if use_est else truth
+        w0 = time.perf_counter()
+        cmd = controller.update(tau, state, trajectory)
+        solve_log[k] = getattr(controller, "last_solve_ms", (time.perf_counter() - w0) * 1e3)
+        vehicle.set_setpoint(cmd.body_rates, float(thrust_model.normalized(cmd.thrust * mass)), cmd.angular_accel)
+        t_log[k] = t
+        p_log[k], v_log[k], q_log[k] = truth.p, truth.v, truth.q
+        rates_log[k], thrust_log[k] = cmd.body_rates, cmd.thrust
+        if vehicle.crashed:
+            crashed = True
+            k_end = k + 1
+            break
+    sl = slice(0, k_end)
+    return FlightLog(
+        t=t_log[sl], tau=t_log[sl] - config.preroll_s, p=p_log[sl], v=v_log[sl], q=q_log[sl],
+        rates=rates_log[sl], thrust=thrust_log[sl], solve_ms=solve_log[sl],
+        est_p=None if est_p is None else est_p[sl], est_v=None if est_v is None else est_v[sl],
+        est_q=None if est_q is None else est_q[sl],
+        crashed=crashed, completed=not crashed and k_end == n,
+        wall_s=time.perf_counter() - wall0, measurements=kept if config.keep_measurements else {},
+        estimator_health=estimator.health() if estimator is not None and hasattr(estimator, "health") else {},
+    )
+
+
+def flight_metrics(log: FlightLog, trajectory: Trajectory) -> dict:
+    """DESIGN.md JSON keys for a flown trajectory (over trajectory time [0, duration])."""
+    inside = (log.tau >= 0.0) & (log.tau <= trajectory.duration + 1e-9)
+    ref = trajectory.sample(log.tau[inside])
+    out: dict = {}
+    if inside.any():
+        out.update(pose_errors(log.p[inside], log.q[inside], ref.p, ref.q, "tracking"))
+        if log.est_p is not None:
+            ok = inside & np.all(np.isfinite(log.est_p), axis=1)
+            out.update(pose_errors(log.est_p[ok], log.est_q[ok], log.p[ok], log.q[ok], "estimation"))
+    solve = log.solve_ms[inside] if inside.any() else log.solve_ms
+    out.update(
+        {
+            "mpc_solve_ms_median": float(np.median(solve)) if solve.size else None,
+            "mpc_solve_ms_p99": float(np.percentile(solve, 99)) if solve.size else None,
+            "mpc_solve_ms_max": float(np.max(solve)) if solve.size else None,
+            "completed": bool(log.completed),
+            "crashed": bool(log.crashed),
+        }
+    )
+    out.update({f"ref_{k}": v for k, v in trajectory_statistics(trajectory).items()})
+    out["wall_s"] = float(log.wall_s)
+    return out
