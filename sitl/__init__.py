@@ -1,1 +1,15 @@
-"""sitl."""
+"""The simulated world: rigid-body quadrotor, PX4-like flight controller, sensor models, virtual vehicle."""
+from .fc import FcConfig, FcMode, FlightController
+from .sensors import (
+    AttitudeConfig, AttitudeSensor, GnssConfig, GnssSensor, ImuConfig, ImuSensor, MagConfig, MagSensor,
+)
+from .vehicle import SimConfig, SimVehicle, TruthState, hover_throttle, lockstep_speed
+from .world import GroundConfig, World
+
+__all__ = [
+    "FcConfig", "FcMode", "FlightController",
+    "AttitudeConfig", "AttitudeSensor", "GnssConfig", "GnssSensor", "ImuConfig", "ImuSensor",
+    "MagConfig", "MagSensor",
+    "SimConfig", "SimVehicle", "TruthState", "hover_throttle", "lockstep_speed",
+    "GroundConfig", "World",
+]
