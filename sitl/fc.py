@@ -6,9 +6,11 @@ stream and offboard-loss timer — evaluated by ``sitl.vehicle`` at event bounda
 ``fc_tick`` (numba, see ``sitl.world`` for why) is one control period of the fast loop and
 runs inside the vehicle kernel between events.
 
-Rate loop: ``alpha = Kp e + I - Kd d(gyro)/dt + alpha_ff``, in angular acceleration
-(rad/s², so gains are independent of the airframe), times the inertia for the torque.
-D acts on the measurement through a first-order low-pass; the integrator is clamped and
+Rate loop: ``alpha = Kp e + I + Kd (alpha_ff - d(gyro)/dt) + alpha_ff``, in angular
+acceleration (rad/s², so gains are independent of the airframe), times the inertia for the
+torque. D acts on the measurement through a first-order low-pass (no kick on setpoint
+steps); a reference angular acceleration ``alpha_ff``, when given, is the setpoint's
+derivative, so it also completes D to act on the error and a ramp is tracked without lag; the integrator is clamped and
 frozen on an axis whose output the mixer saturated in the direction of the error, and reset
 while the vehicle rests on the ground (PX4's landed state).
 
@@ -65,11 +67,11 @@ class FcConfig:
     (roll, pitch, yaw): P 1/s, I 1/s², D dimensionless, I limit rad/s²."""
 
     rate_hz: float = field(default=1000.0, metadata={"range": (400.0, 8000.0), "unit": "Hz"})
-    rate_p: tuple[float, float, float] = field(default=(60.0, 60.0, 30.0), metadata={"range": (0.0, 1000.0), "unit": "1/s"})
-    rate_i: tuple[float, float, float] = field(default=(150.0, 150.0, 60.0), metadata={"range": (0.0, 10000.0), "unit": "1/s^2"})
-    rate_d: tuple[float, float, float] = field(default=(1.0, 1.0, 0.0), metadata={"range": (0.0, 10.0), "unit": ""})
+    rate_p: tuple[float, float, float] = field(default=(200.0, 200.0, 120.0), metadata={"range": (0.0, 1000.0), "unit": "1/s"})
+    rate_i: tuple[float, float, float] = field(default=(40.0, 40.0, 20.0), metadata={"range": (0.0, 10000.0), "unit": "1/s^2"})
+    rate_d: tuple[float, float, float] = field(default=(2.5, 2.5, 2.0), metadata={"range": (0.0, 10.0), "unit": ""})
     rate_i_limit: tuple[float, float, float] = field(default=(100.0, 100.0, 50.0), metadata={"range": (0.0, 10000.0), "unit": "rad/s^2"})
-    d_cutoff_hz: float = field(default=50.0, metadata={"range": (1.0, 1000.0), "unit": "Hz"})
+    d_cutoff_hz: float = field(default=30.0, metadata={"range": (1.0, 1000.0), "unit": "Hz"})
     gyro_noise: float = field(default=np.radians(1.0), metadata={"range": (0.0, 1.0), "unit": "rad/s"})
     # COM_OF_LOSS_T: setpoint silence after which offboard is lost.
     offboard_loss_timeout: float = field(default=0.5, metadata={"range": (0.01, 60.0), "unit": "s"})
@@ -219,7 +221,8 @@ def fc_tick(mode: int, sp: np.ndarray, fs: np.ndarray, prm: np.ndarray, x: np.nd
         e = rates[i] - gyro[i]
         d_raw = (gyro[i] - fs[_GPREV + i]) / dt if fs[_HAS_PREV] > 0.0 else 0.0
         fs[_DF + i] += alpha * (d_raw - fs[_DF + i])
-        acc = prm[_KP + i] * e + fs[_I + i] - prm[_KD + i] * fs[_DF + i] + ff[i]
+        # The reference's own derivative is ff: D then acts on the error derivative.
+        acc = prm[_KP + i] * e + fs[_I + i] + prm[_KD + i] * (ff[i] - fs[_DF + i]) + ff[i]
         torque[i] = prm[_J + i] * acc
         # Conditional integration: stop winding further into a saturated output.
         if not (fs[_SAT + i] > 0.0 and e * acc > 0.0):
