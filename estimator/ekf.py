@@ -1,0 +1,442 @@
+"""The core error-state EKF: nominal-state propagation, covariance prediction, generic update.
+
+Nominal state ``x`` is a flat tuple of 16 floats (kept as Python floats because the
+per-sample propagation is scalar work that numpy's per-call overhead would dominate)::
+
+    x = (p_e, p_n, p_u,  v_e, v_n, v_u,  q_w, q_x, q_y, q_z,  bg_x, bg_y, bg_z,  ba_x, ba_y, ba_z)
+
+``p`` ENU position (m), ``v`` ENU velocity (m/s), ``q`` body(FLU) -> world(ENU) Hamilton
+quaternion, ``bg`` gyro bias (rad/s), ``ba`` accelerometer bias (m/s²), both body frame.
+
+Error state (15,), in the order ``[δp, δθ, δv, δb_g, δb_a]`` (slices ``P_, TH, V, BG, BA``)
+where δθ is the *world-frame* attitude error: ``q_true = Exp(δθ) ⊗ q``. The world frame
+makes δθ_z exactly "heading" and δθ_x,y exactly "tilt", which is what lets the magnetometer
+and FC-attitude units be kept from touching each other's axes, and it makes the isotropic
+IMU noise enter the covariance independently of the attitude.
+
+An IMU sample is a 6-tuple ``(gx, gy, gz, ax, ay, az)``: instantaneous body rate (rad/s)
+and specific force (m/s²). A step from sample ``u0`` at ``t0`` to ``u1`` at ``t1`` uses
+their mean (trapezoidal rule), which removes the half-sample time shift a one-sided hold
+would add (0.05 m/s of velocity error at 38 m/s² and 400 Hz).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+GRAVITY = 9.80665
+"""Standard gravity (m/s²); world gravity vector is ``(0, 0, -GRAVITY)`` in ENU."""
+
+N_ERR = 15
+P_ = slice(0, 3)
+TH = slice(3, 6)
+V = slice(6, 9)
+BG = slice(9, 12)
+BA = slice(12, 15)
+YAW = 5
+"""Index of δθ_z, the heading component of the world-frame attitude error."""
+TILT = (3, 4)
+"""Indices of δθ_x, δθ_y, the tilt components."""
+
+State = tuple  # 16 floats, see module docstring
+Imu = tuple  # 6 floats, see module docstring
+
+
+@dataclass(frozen=True)
+class NoiseParams:
+    """Every noise coefficient of the filter, in physical units.
+
+    Process noise is given as continuous spectral densities (the discrete covariance then
+    scales with dt by construction); measurement noise as 1-σ values.
+    """
+
+    gyro_noise: float = field(default=8.7e-4, metadata={"range": (0.0, 1.0), "unit": "rad/s/sqrt(Hz)"})
+    accel_noise: float = field(default=5.0e-3, metadata={"range": (0.0, 10.0), "unit": "m/s^2/sqrt(Hz)"})
+    gyro_bias_walk: float = field(default=1.0e-5, metadata={"range": (0.0, 100.0), "unit": "rad/s^2/sqrt(Hz)"})
+    accel_bias_walk: float = field(default=2.0e-4, metadata={"range": (0.0, 10.0), "unit": "m/s^3/sqrt(Hz)"})
+    # Extra unmodelled-dynamics noise directly on the error states; zero for a physical
+    # model, non-zero only to express the thesis' additive Q matrices.
+    position_walk: float = field(default=0.0, metadata={"range": (0.0, 10.0), "unit": "m/sqrt(s)"})
+    attitude_walk: float = field(default=0.0, metadata={"range": (0.0, 1000.0), "unit": "rad/sqrt(s)"})
+    velocity_walk: float = field(default=0.0, metadata={"range": (0.0, 1000.0), "unit": "m/s/sqrt(s)"})
+    # Measurement noise.
+    gnss_sigma_scale: float = field(default=1.0, metadata={"range": (0.0, 100.0)})
+    gnss_sigma_floor: float = field(default=0.005, metadata={"range": (1e-4, 100.0), "unit": "m"})
+    gnss_velocity_sigma: float = field(default=0.05, metadata={"range": (1e-3, 10.0), "unit": "m/s"})
+    attitude_sigma: float = field(default=math.radians(0.5), metadata={"range": (1e-4, 1.0), "unit": "rad"})
+    # The FC attitude comes from the same gyro as our prediction, so its errors are not
+    # independent of ours; inflating its R is the honest first-order treatment.
+    attitude_inflation: float = field(default=2.0, metadata={"range": (1.0, 100.0)})
+    mag_sigma: float = field(default=0.05, metadata={"range": (1e-4, 1.0), "unit": "unit field"})
+
+
+@dataclass(slots=True)
+class Innovation:
+    """A linearised measurement: ``residual`` (m,), ``H`` (m, 15) w.r.t. the error state,
+    ``R`` (m, m), and ``frozen`` error indices the update is not allowed to correct."""
+
+    residual: np.ndarray
+    H: np.ndarray
+    R: np.ndarray
+    frozen: tuple[int, ...] = ()
+
+
+class Nominal:
+    """Numpy view of a nominal state for the measurement models.
+
+    ``omega`` is the bias-corrected body rate of the node's IMU sample, used to move the
+    attitude from the node's time to a measurement's time of validity.
+    """
+
+    __slots__ = ("p", "v", "q", "gyro_bias", "accel_bias", "omega")
+
+    def __init__(self, x: State, imu: Imu):
+        a = np.array(x)
+        self.p, self.v, self.q = a[0:3], a[3:6], a[6:10]
+        self.gyro_bias, self.accel_bias = a[10:13], a[13:16]
+        self.omega = np.array(imu[:3]) - self.gyro_bias
+
+    def rotation_at(self, dt: float) -> np.ndarray:
+        """Body -> world rotation matrix (3, 3) ``dt`` seconds after the node."""
+        return _matrix(quat_mul(tuple(self.q), quat_exp(*(self.omega * dt))))
+
+    def position_at(self, dt: float) -> np.ndarray:
+        """ENU position (3,) ``dt`` seconds after the node (the acceleration term is below
+        1e-4 m for the at most one IMU period that ``dt`` spans)."""
+        return self.p + self.v * dt
+
+
+# --- scalar quaternion helpers (hot path: Python floats, no numpy) --------------------
+
+def quat_mul(p: tuple, q: tuple) -> tuple:
+    """Hamilton product ``p ⊗ q`` of two 4-tuples."""
+    pw, px, py, pz = p
+    qw, qx, qy, qz = q
+    return (
+        pw * qw - px * qx - py * qy - pz * qz,
+        pw * qx + px * qw + py * qz - pz * qy,
+        pw * qy - px * qz + py * qw + pz * qx,
+        pw * qz + px * qy - py * qx + pz * qw,
+    )
+
+
+def quat_exp(rx: float, ry: float, rz: float) -> tuple:
+    """Quaternion of the rotation vector ``(rx, ry, rz)``."""
+    angle = math.sqrt(rx * rx + ry * ry + rz * rz)
+    if angle < 1e-8:
+        s = 0.5 - angle * angle / 48.0  # sin(a/2)/a, exact to float precision here
+        return (1.0 - angle * angle / 8.0, s * rx, s * ry, s * rz)
+    s = math.sin(0.5 * angle) / angle
+    return (math.cos(0.5 * angle), s * rx, s * ry, s * rz)
+
+
+def _matrix(q: tuple) -> np.ndarray:
+    return np.array(_matrix_rows(q)).reshape(3, 3)
+
+
+def _matrix_rows(q: tuple) -> list:
+    """Row-major body -> world rotation matrix of a unit 4-tuple, as a flat list of 9."""
+    w, x, y, z = q
+    return [
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    ]
+
+
+def predict_mean(x: State, u0: Imu, u1: Imu, dt: float) -> tuple[State, list, tuple]:
+    """Propagate the nominal state over one IMU interval.
+
+    Returns ``(x1, R_mid, a_w)``: the new state, the mid-interval rotation (flat row-major
+    list of 9) and the bias-corrected specific force in world (3-tuple); the latter two
+    are the linearisation point of the transition matrix. Rotating the mean specific force
+    with the mid-interval attitude makes the velocity step second-order accurate. Written
+    out in scalars: this runs once per IMU sample and per re-propagated sample.
+    """
+    px, py, pz, vx, vy, vz, qw, qx, qy, qz, bgx, bgy, bgz, bax, bay, baz = x
+    # Half-interval rotation of the mean rate: dq = Exp(ω̄ dt / 2).
+    hd = 0.5 * dt
+    rx = hd * (0.5 * (u0[0] + u1[0]) - bgx)
+    ry = hd * (0.5 * (u0[1] + u1[1]) - bgy)
+    rz = hd * (0.5 * (u0[2] + u1[2]) - bgz)
+    dw, dx, dy, dz = quat_exp(rx, ry, rz)
+    # q_mid = q ⊗ dq, q1 = q_mid ⊗ dq
+    mw = qw * dw - qx * dx - qy * dy - qz * dz
+    mx = qw * dx + qx * dw + qy * dz - qz * dy
+    my = qw * dy - qx * dz + qy * dw + qz * dx
+    mz = qw * dz + qx * dy - qy * dx + qz * dw
+    ew = mw * dw - mx * dx - my * dy - mz * dz
+    ex = mw * dx + mx * dw + my * dz - mz * dy
+    ey = mw * dy - mx * dz + my * dw + mz * dx
+    ez = mw * dz + mx * dy - my * dx + mz * dw
+    n = 1.0 / math.sqrt(ew * ew + ex * ex + ey * ey + ez * ez)
+    R = _matrix_rows((mw, mx, my, mz))
+    ax = 0.5 * (u0[3] + u1[3]) - bax
+    ay = 0.5 * (u0[4] + u1[4]) - bay
+    az = 0.5 * (u0[5] + u1[5]) - baz
+    awx = R[0] * ax + R[1] * ay + R[2] * az
+    awy = R[3] * ax + R[4] * ay + R[5] * az
+    awz = R[6] * ax + R[7] * ay + R[8] * az
+    gz = awz - GRAVITY
+    hdt2 = hd * dt
+    x1 = (
+        px + vx * dt + awx * hdt2, py + vy * dt + awy * hdt2, pz + vz * dt + gz * hdt2,
+        vx + awx * dt, vy + awy * dt, vz + gz * dt,
+        ew * n, ex * n, ey * n, ez * n,
+        bgx, bgy, bgz, bax, bay, baz,
+    )
+    return x1, R, (awx, awy, awz)
+
+
+def _transition_basis() -> tuple[np.ndarray, np.ndarray]:
+    """Φ as a linear map of the 28-vector ``[R, A, A R, 1]`` (R row-major, A = [a_w]x).
+
+    The exact exponential of the constant-coefficient error dynamics over dt (F is
+    nilpotent of order 4) is ``I`` plus::
+
+        Φ_pv = I dt      Φ_pθ = -A dt²/2   Φ_pbg = A R dt³/6   Φ_pba = -R dt²/2
+        Φ_θbg = -R dt
+        Φ_vθ = -A dt     Φ_vbg = A R dt²/2  Φ_vba = -R dt
+
+    Returns its entries as rows ``(flat Φ index, source index, sign, power of dt)``;
+    scaled by ``sign dt^power / power!`` they form a (225, 28) matrix, so building Φ is one
+    matrix-vector product written straight into Φ's buffer.
+    """
+    blocks = [  # (row block, col block, source 0=R 1=A 2=AR, sign, dt power)
+        (0, 1, 1, -1.0, 2), (0, 3, 2, 1.0, 3), (0, 4, 0, -1.0, 2),
+        (1, 3, 0, -1.0, 1),
+        (2, 1, 1, -1.0, 1), (2, 3, 2, 1.0, 2), (2, 4, 0, -1.0, 1),
+    ]
+    entries = []
+    for rb, cb, s, sign, power in blocks:
+        for i in range(3):
+            for j in range(3):
+                entries.append(((3 * rb + i) * N_ERR + 3 * cb + j, 9 * s + 3 * i + j, sign, power))
+    for i in range(3):
+        entries.append((i * N_ERR + 6 + i, 27, 1.0, 1))  # Φ_pv = I dt
+    for i in range(N_ERR):
+        entries.append((i * N_ERR + i, 27, 1.0, 0))  # the identity
+    return np.array(entries)
+
+
+_PHI_ENTRIES = _transition_basis()
+
+
+class ErrorStateEKF:
+    """The stateless filter mathematics shared by live filtering and re-propagation.
+
+    State (nominal tuple + covariance) is owned by the caller (the history), so the same
+    two functions, :meth:`predict` and :meth:`correct`, produce the live estimate and every
+    replayed one — which is what makes delayed fusion exact.
+    """
+
+    def __init__(self, noise: NoiseParams):
+        self.noise = noise
+        self._phi = np.eye(N_ERR)
+        self._phi_flat = self._phi.reshape(-1)  # a view: writing it writes Φ
+        self._basis_cache: dict[float, np.ndarray] = {}
+        self._q_cache: dict[float, np.ndarray] = {}
+
+    def process_noise(self, dt: float) -> np.ndarray:
+        """Discrete process noise (15, 15) of one step.
+
+        The IMU white noise is isotropic, so in the world-frame error it is attitude
+        independent: ``Q_θθ = σ_g² dt I``, ``Q_vv = σ_a² dt I``, ``Q_pv = σ_a² dt²/2 I``,
+        ``Q_pp = σ_a² dt³/3 I``; bias random walks ``σ² dt``. Terms of order σ_bg² dt² are
+        dropped (1e-9 of the kept ones). Cached per dt (timestamps quantised to µs give a
+        handful of distinct values).
+        """
+        Q = self._q_cache.get(dt)
+        if Q is None:
+            if len(self._q_cache) > 256:  # jittery timestamps: keep the cache bounded
+                self._q_cache.clear()
+            d = dt
+            n = self.noise
+            sa2, sg2 = n.accel_noise ** 2, n.gyro_noise ** 2
+            Q = np.zeros((N_ERR, N_ERR))
+            eye = np.eye(3)
+            Q[P_, P_] = (sa2 * d ** 3 / 3.0 + n.position_walk ** 2 * d) * eye
+            Q[P_, V] = Q[V, P_] = sa2 * d * d / 2.0 * eye
+            Q[TH, TH] = (sg2 + n.attitude_walk ** 2) * d * eye
+            Q[V, V] = (sa2 + n.velocity_walk ** 2) * d * eye
+            Q[BG, BG] = n.gyro_bias_walk ** 2 * d * eye
+            Q[BA, BA] = n.accel_bias_walk ** 2 * d * eye
+            self._q_cache[dt] = Q
+        return Q
+
+    def transition(self, R: list, a_w: tuple, dt: float) -> np.ndarray:
+        """Error-state transition Φ (15, 15) about rotation ``R`` (flat row-major list) and
+        world force ``a_w``. The returned array is reused: consume it before the next call."""
+        B = self._basis_cache.get(dt)
+        if B is None:
+            if len(self._basis_cache) > 256:
+                self._basis_cache.clear()
+            flat, src, sign, power = _PHI_ENTRIES.T
+            B = np.zeros((N_ERR * N_ERR, 28))
+            B[flat.astype(int), src.astype(int)] = sign * dt ** power / np.array([math.factorial(int(k)) for k in power])
+            self._basis_cache[dt] = B
+        ax, ay, az = a_w
+        # A R with A = [a]x, row by row: (a x column j of R) components.
+        np.dot(B, np.array(R + [
+            0.0, -az, ay, az, 0.0, -ax, -ay, ax, 0.0,
+            ay * R[6] - az * R[3], ay * R[7] - az * R[4], ay * R[8] - az * R[5],
+            az * R[0] - ax * R[6], az * R[1] - ax * R[7], az * R[2] - ax * R[8],
+            ax * R[3] - ay * R[0], ax * R[4] - ay * R[1], ax * R[5] - ay * R[2],
+            1.0,
+        ]), out=self._phi_flat)
+        return self._phi
+
+    def predict(self, x: State, P: np.ndarray, u0: Imu, u1: Imu, dt: float) -> tuple[State, np.ndarray]:
+        """One IMU step: nominal mean and ``P1 = Φ P Φᵀ + Q(dt)`` (a new array)."""
+        x1, R, a_w = predict_mean(x, u0, u1, dt)
+        phi = self.transition(R, a_w, dt)
+        P1 = np.dot(np.dot(phi, P), phi.T)
+        P1 += self.process_noise(dt)
+        return x1, P1
+
+    @staticmethod
+    def nis(P: np.ndarray, inn: Innovation) -> tuple[float, np.ndarray, np.ndarray]:
+        """Normalised innovation squared ``rᵀ S⁻¹ r`` with ``S = H P Hᵀ + R``; also
+        returns ``P Hᵀ`` (15, m) and ``S⁻¹`` for the update."""
+        PHt = P @ inn.H.T
+        S_inv = np.linalg.inv(inn.H @ PHt + inn.R)
+        r = inn.residual
+        return float(r @ S_inv @ r), PHt, S_inv
+
+    def correct(self, x: State, P: np.ndarray, inn: Innovation, gate: float | None = None,
+                recover: bool = False) -> tuple[State, np.ndarray, bool, float]:
+        """Gated measurement update; returns ``(x, P, accepted, nis)``.
+
+        ``gate`` is the chi-square threshold on the NIS (None: ungated). ``recover`` first
+        inflates P along the correction that would explain the whole residual,
+        ``δx₀ = P Hᵀ (H P Hᵀ)⁻¹ r``, by ``δx₀ δx₀ᵀ``: after sustained rejection the filter
+        admits it may be wrong by exactly that much, and the update then always passes
+        (its NIS becomes a / (1 + a) < 1).
+
+        The gain rows of ``inn.frozen`` are zeroed; the Joseph form keeps P the true
+        covariance for that suboptimal gain. The correction is injected into the nominal
+        state and P is reset for the new attitude linearisation point
+        (``G_θ = I + [δθ/2]x`` for the world-frame error).
+        """
+        if recover:
+            PHt = P @ inn.H.T
+            dx0 = PHt @ np.linalg.solve(inn.H @ PHt, inn.residual)
+            dx0[list(inn.frozen)] = 0.0
+            P = P + np.outer(dx0, dx0)
+        nis, PHt, S_inv = self.nis(P, inn)
+        if gate is not None and nis > gate and not recover:
+            return x, P, False, nis
+        K = PHt @ S_inv
+        if inn.frozen:
+            K[list(inn.frozen), :] = 0.0
+        A = np.eye(N_ERR) - K @ inn.H
+        P = A @ P @ A.T + K @ inn.R @ K.T
+        dx = K @ inn.residual
+        x = inject(x, dx)
+        half = 0.5 * dx[TH]
+        if half @ half > 1e-18:
+            G = np.eye(N_ERR)
+            G[TH, TH] += np.array([[0.0, -half[2], half[1]], [half[2], 0.0, -half[0]], [-half[1], half[0], 0.0]])
+            P = G @ P @ G.T
+        return x, 0.5 * (P + P.T), True, nis
+
+
+def inject(x: State, dx: np.ndarray) -> State:
+    """Nominal state corrected by an error-state vector (15,): ``q ← Exp(δθ) ⊗ q``."""
+    d = dx.tolist()
+    q = quat_mul(quat_exp(d[3], d[4], d[5]), x[6:10])
+    n = 1.0 / math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    return (
+        x[0] + d[0], x[1] + d[1], x[2] + d[2],
+        x[3] + d[6], x[4] + d[7], x[5] + d[8],
+        q[0] * n, q[1] * n, q[2] * n, q[3] * n,
+        x[10] + d[9], x[11] + d[10], x[12] + d[11],
+        x[13] + d[12], x[14] + d[13], x[15] + d[14],
+    )
+
+
+def chi2_quantile(probability: float, dof: int) -> float:
+    """Chi-square quantile (the gate threshold) by bisection on the regularised lower
+    incomplete gamma function, evaluated by its power series (no scipy)."""
+    s = 0.5 * dof
+
+    def cdf(xv: float) -> float:
+        z = 0.5 * xv
+        term = math.exp(s * math.log(z) - z - math.lgamma(s + 1.0)) if z > 0 else 0.0
+        total, k = term, 0
+        while term > 1e-17 * total and k < 1000:
+            k += 1
+            term *= z / (s + k)
+            total += term
+        return total
+
+    lo, hi = 0.0, 10.0 * dof + 100.0
+    for _ in range(100):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if cdf(mid) < probability else (lo, mid)
+    return 0.5 * (lo + hi)
+
+
+class InnovationGate:
+    """Chi-square gate of one measurement kind, its counters and its recovery rule.
+
+    A measurement passes when its NIS is below the ``probability`` quantile of the
+    chi-square distribution with the residual's degrees of freedom. After
+    ``recovery_count`` consecutive rejections, or rejections for ``recovery_time`` s, the
+    next rejected one is fused with recovery (:meth:`ErrorStateEKF.correct` ``recover``):
+    a persistent offset is a real change (a new RTK datum, a magnetic disturbance that
+    stays), not a glitch, and the filter must follow it rather than diverge from it.
+    """
+
+    def __init__(self, probability: float, recovery_count: int, recovery_time: float):
+        self.probability = probability
+        self.recovery_count = recovery_count
+        self.recovery_time = recovery_time
+        self._thresholds: dict[int, float] = {}
+        self.accepted = self.rejected = self.recovered = self.dropped = self.invalid = 0
+        self.nis_sum = self.nis_norm_sum = 0.0
+        self.nis_count = 0
+        self.nis_last = float("nan")
+        self._streak = 0
+        self._streak_start = 0.0
+
+    def threshold(self, dof: int) -> float:
+        """NIS threshold for a ``dof``-dimensional residual."""
+        thr = self._thresholds.get(dof)
+        if thr is None:
+            thr = self._thresholds[dof] = chi2_quantile(self.probability, dof)
+        return thr
+
+    def record_nis(self, nis: float, dof: int) -> None:
+        self.nis_last = nis
+        self.nis_sum += nis
+        self.nis_norm_sum += nis / dof
+        self.nis_count += 1
+
+    def on_accept(self) -> None:
+        self.accepted += 1
+        self._streak = 0
+
+    def on_reject(self, t: float) -> bool:
+        """Count a rejection at time ``t``; True if recovery is due now."""
+        self._streak += 1
+        if self._streak == 1:
+            self._streak_start = t
+        if self._streak > self.recovery_count or t - self._streak_start >= self.recovery_time:
+            self._streak = 0
+            self.recovered += 1
+            return True
+        self.rejected += 1
+        return False
+
+    def stats(self) -> dict:
+        """Counters and NIS statistics (``nis_mean_per_dof`` ≈ 1 for a consistent filter)."""
+        n = max(self.nis_count, 1)
+        return {
+            "accepted": self.accepted, "rejected": self.rejected, "recovered": self.recovered,
+            "dropped": self.dropped, "invalid": self.invalid,
+            "nis_last": self.nis_last, "nis_mean": self.nis_sum / n if self.nis_count else float("nan"),
+            "nis_mean_per_dof": self.nis_norm_sum / n if self.nis_count else float("nan"),
+        }
