@@ -9,10 +9,11 @@ runs inside the vehicle kernel between events.
 Rate loop: ``alpha = Kp e + I + Kd (alpha_ff - d(gyro)/dt) + alpha_ff``, in angular
 acceleration (rad/s², so gains are independent of the airframe), times the inertia for the
 torque. D acts on the measurement through a first-order low-pass (no kick on setpoint
-steps); a reference angular acceleration ``alpha_ff``, when given, is the setpoint's
-derivative, so it also completes D to act on the error and a ramp is tracked without lag; the integrator is clamped and
-frozen on an axis whose output the mixer saturated in the direction of the error, and reset
-while the vehicle rests on the ground (PX4's landed state).
+steps); the optional reference angular acceleration ``alpha_ff`` is the setpoint's
+derivative, so it also turns D into a D on the error and a ramp is tracked without lag.
+The integrator is clamped, frozen on an axis whose output the mixer saturated in the
+direction of the error, and reset while the vehicle rests on the ground (PX4's landed
+state).
 
 Mixer (quad-X, where equal thrust on all rotors is pure collective): roll/pitch first,
 scaled down only if their spread alone exceeds the rotor range; then collective shifted

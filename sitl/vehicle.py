@@ -63,14 +63,20 @@ def hover_throttle(config: SimConfig) -> float:
     return ThrustModel(thrust_max=v.thrust_max, curve=config.fc.thrust_curve).hover_throttle(v.hover_thrust)
 
 
+def _sample_times(k0: int, rate: float, t_end: float) -> np.ndarray:
+    """Times k / rate for k >= k0 up to ``t_end``, from integers so grids never drift."""
+    k1 = int(np.floor((t_end + _EPS) * rate))
+    return np.arange(k0, k1 + 1) / rate
+
+
 @numba.njit(cache=True)
 def _simulate(x, contact, f_target, fs, fc_prm, sp, mode, B, w_prm, A, work, clock,
               world_rate, fc_rate, t_end, sample_t, rows, gyro_noise):
     """Run from ``clock[0]`` to ``t_end`` or the first touchdown, whichever comes first.
 
     ``clock`` (3,) = [t, world nodes passed, next FC tick index], updated in place. Truth
-    rows at ``sample_t`` (n,) go to ``rows`` (n, ROW_SIZE). Returns (rows recorded, FC
-    gyro-noise rows used, touched down).
+    rows at ``sample_t`` (n,) up to the time reached go to ``rows`` (n, ROW_SIZE). Returns
+    (FC gyro-noise rows used, touched down).
     """
     t, kw, kf = clock[0], clock[1], clock[2]
     n = sample_t.shape[0]
@@ -98,7 +104,7 @@ def _simulate(x, contact, f_target, fs, fc_prm, sp, mode, B, w_prm, A, work, clo
         if t >= t_w - _EPS:
             kw += 1.0
     clock[0], clock[1], clock[2] = t, kw, kf
-    return i, used, touched
+    return used, touched
 
 
 class SimVehicle:
@@ -125,7 +131,6 @@ class SimVehicle:
         self._clock = np.zeros(3)
         self._f_target = np.zeros(4)
         self._pending: list[tuple[float, object]] = []
-        self._touched = False
         if hovering:
             hover = np.linalg.solve(allocation_matrix(config.vehicle), [config.vehicle.hover_thrust, 0.0, 0.0, 0.0])
             self.world.reset(position, yaw, rotor_thrust=hover)
@@ -149,32 +154,30 @@ class SimVehicle:
         reference angular acceleration (3,) rad/s², stamped now."""
         self.fc.set_setpoint(self.t, body_rates, thrust_normalized, angular_accel_ff)
 
-    def _sample_times(self, k0: int, rate: float, t_end: float) -> np.ndarray:
-        k1 = int(np.floor((t_end + _EPS) * rate))
-        return np.arange(k0, k1 + 1) / rate
-
     def advance(self, until: float) -> list[tuple[float, object]]:
         """Simulate up to ``until``; every measurement delivered in (previous t, until] as
         (arrival time, measurement), sorted by arrival (ties in sensor order)."""
         w = self.world
         while self.t < until - _EPS:
             t = self.t
-            self.fc.update(t, w.on_ground, self._touched)
+            self.fc.update(t, w.on_ground, False)
             seg_end = until
             deadline = self.fc.offboard_deadline()
             if deadline is not None and deadline > t + _EPS:
                 seg_end = min(seg_end, deadline)
-            times = [self._sample_times(k, s.rate_hz, seg_end) for k, s in zip(self._next_k, self._sensors)]
+            times = [_sample_times(k, s.rate_hz, seg_end) for k, s in zip(self._next_k, self._sensors)]
             sample_t = np.unique(np.concatenate(times))
             rows = np.empty((sample_t.shape[0], ROW_SIZE))
             n_ticks = int(np.floor((seg_end + _EPS) * self.fc.config.rate_hz) - self._clock[2]) + 2
-            recorded, used, self._touched = _simulate(
+            used, touched = _simulate(
                 w.state, w.contact, self._f_target, self.fc.state, self.fc.params, self.fc.setpoint,
                 self.fc.kernel_mode, self.fc.mixer_inverse, w.params, w.allocation, w.work, self._clock,
                 w.rate_hz, self.fc.config.rate_hz, seg_end, sample_t, rows, self._fc_noise.peek(max(n_ticks, 1)),
             )
             self._fc_noise.consume(used)
             t_reached = self.t
+            if touched:
+                self.fc.update(t_reached, w.on_ground, True)
             for j, (sensor, ts) in enumerate(zip(self._sensors, times)):
                 ts = ts[ts <= t_reached + _EPS]
                 if ts.size == 0:
@@ -183,8 +186,7 @@ class SimVehicle:
                 sensor_rows = rows[np.searchsorted(sample_t, ts - _EPS)]
                 self._pending.extend((m.t + sensor.latency, m) for m in sensor.measure(ts, sensor_rows))
         w.t = self.t
-        self.fc.update(self.t, w.on_ground, self._touched)
-        self._touched = False
+        self.fc.update(self.t, w.on_ground, False)
         self._pending.sort(key=lambda item: item[0])
         cut = 0
         while cut < len(self._pending) and self._pending[cut][0] <= until + _EPS:
