@@ -3,3 +3,8 @@ from .model import GRAVITY, VehicleParams, allocation_matrix, rotor_positions
 from .trajectory import FlatOutputs, Reference, Trajectory
 
 __all__ = ["GRAVITY", "VehicleParams", "allocation_matrix", "rotor_positions", "FlatOutputs", "Reference", "Trajectory"]
+from .disturbance import DisturbanceConfig, DisturbanceEstimator
+from .mpc import MpcConfig, MpcController, mpc_benchmark
+from .sampler import ReferenceSampler
+
+__all__ += ["DisturbanceConfig", "DisturbanceEstimator", "MpcConfig", "MpcController", "mpc_benchmark", "ReferenceSampler"]

@@ -25,7 +25,7 @@ IPOPT on the same problem is kept as the measured baseline (``mpc_benchmark``).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import casadi as ca
 import numpy as np
@@ -58,8 +58,9 @@ class MpcConfig:
     horizon: int = field(default=20, metadata={"range": (2, 100)})
     dt: float = field(default=0.05, metadata={"range": (0.005, 0.2), "unit": "s"})
     solver: str = field(default="sqp_hpipm", metadata={"choices": SOLVERS})
-    # SQP iterations per control tick; the solver stops earlier once converged.
-    max_iter: int = field(default=3, metadata={"range": (1, 100)})
+    # SQP iterations per control tick (stops earlier once converged): one more than RTI as
+    # insurance at the thrust limit; further ones changed nothing measurable (module doc).
+    max_iter: int = field(default=2, metadata={"range": (1, 100)})
     tol: float = field(default=1e-4, metadata={"range": (1e-12, 1.0)})
     w_position: tuple[float, float, float] = field(default=(200.0, 200.0, 500.0), metadata={"range": (0.0, 1e6)})
     w_velocity: tuple[float, float, float] = field(default=(10.0, 10.0, 10.0), metadata={"range": (0.0, 1e6)})
@@ -72,8 +73,9 @@ class MpcConfig:
     # feedback on the next tick still has authority when the plan rides a limit.
     thrust_margin: float = field(default=0.05, metadata={"range": (0.0, 0.5)})
     # Dynamics gaps (m, m/s, quaternion units) beyond this are not the linearisation error a
-    # solution stopped after max_iter may carry but a broken solve: the plan is rejected.
-    max_gap: float = field(default=0.1, metadata={"range": (1e-9, 10.0)})
+    # solution stopped after max_iter may carry (up to ~0.3 recovering from 1.4 m and 50°
+    # off) but a broken solve: the plan is rejected.
+    max_gap: float = field(default=1.0, metadata={"range": (1e-9, 10.0)})
     # Attitude gain of the fallback command used when no usable plan exists.
     fallback_attitude_gain: float = field(default=8.0, metadata={"range": (0.0, 100.0), "unit": "1/s"})
     disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
@@ -153,6 +155,7 @@ class MpcController:
         self.thrust_bounds = (c_lo + margin, c_hi - margin)
         self.rate_bounds = np.asarray(params.body_rate_max, dtype=float)
         self.step = model_step_function(params)
+        self._rollout = self.step.mapaccum(self.N)
         self._offsets = np.arange(self.N + 1) * config.dt
         self.disturbance = DisturbanceEstimator(params, config.disturbance)
         self._build_solver()
@@ -317,7 +320,11 @@ class MpcController:
 
         shifted = self._shifted_plan(t)
         if shifted is None:
-            x_guess, u_guess = x_ref.copy(), u_ref
+            # Cold start: the reference inputs rolled out from the state, a guess without
+            # dynamics gaps however far the state is from the reference.
+            u_guess = np.clip(u_ref, self._u_lo, self._u_hi)
+            rollout = self._rollout(x0, u_guess.T, d, self.config.dt)
+            x_guess = np.vstack([x0, np.asarray(rollout).T])
         else:
             x_guess, u_guess = shifted
             # The plan and the state may sit in opposite quaternion hemispheres; the model
@@ -365,3 +372,51 @@ class MpcController:
             q_err = quat.normalize(quat.multiply(quat.conjugate(quat.normalize(state.q)), ref.q[0]))
             rates += self.config.fallback_attitude_gain * 2.0 * q_err[1:]
         return np.clip(np.concatenate([[ref.thrust[0]], rates]), self._u_lo, self._u_hi)
+
+
+def _model_loop(controller: MpcController, trajectory: Trajectory, seconds: float, period: float) -> np.ndarray:
+    """Fly ``controller`` on its own nominal model at ``1 / period`` Hz from a slightly
+    perturbed start; returns the position error norm (m) at every tick."""
+    ref = trajectory.sample(0.0)
+    q0 = quat.multiply(ref.q[0], quat.exp(np.array([0.0, 0.0, np.radians(5.0)])))
+    x = np.concatenate([ref.p[0] + [0.10, -0.10, 0.05], ref.v[0] + [0.2, 0.0, 0.0], q0])
+    errors = []
+    for i in range(int(round(seconds / period))):
+        t = i * period
+        cmd = controller.update(t, NavState(t=t, p=x[:3], v=x[3:6], q=x[6:]), trajectory)
+        u = np.concatenate([[cmd.thrust], cmd.body_rates])
+        x = np.asarray(controller.step(x, u, NOMINAL_DISTURBANCE, period)).ravel()
+        x[6:] = quat.normalize(x[6:])
+        errors.append(np.linalg.norm(x[:3] - trajectory.sample(t + period).p[0]))
+    return np.asarray(errors)
+
+
+def mpc_benchmark(
+    seconds: float | None = None,
+    trajectory: Trajectory | None = None,
+    params: VehicleParams = VehicleParams(),
+    config: MpcConfig = MpcConfig(),
+    period: float = 0.01,
+) -> dict[str, float]:
+    """Solve-time benchmark of the configured MPC and of IPOPT on the same problem.
+
+    Each controller flies the race lap (``offboard.library`` race mode 3 unless a trajectory
+    is given) on the MPC's own model for ``seconds`` (default: the whole lap) at the control
+    rate, so every solve is warm-started as in flight. Returns ``mpc_solve_ms_{median,p99,
+    max}``, ``ipopt_solve_ms_{median,p99,max}`` (whole ``update`` calls, ms), the failure
+    counts ``mpc_failures``/``ipopt_failures`` and the model-loop tracking error
+    ``{mpc,ipopt}_model_loop_position3d_rmse_m`` (a sanity check, not the flight result).
+    """
+    if trajectory is None:
+        from .library import make_trajectory
+
+        trajectory = make_trajectory("race", 3)
+    seconds = trajectory.duration if seconds is None else seconds
+    out: dict[str, float] = {}
+    for prefix, cfg in (("mpc", config), ("ipopt", replace(config, solver="ipopt"))):
+        controller = MpcController(params, cfg)
+        errors = _model_loop(controller, trajectory, seconds, period)
+        out.update(summarize_ms(controller.solve_ms, prefix))
+        out[f"{prefix}_failures"] = controller.failures
+        out[f"{prefix}_model_loop_position3d_rmse_m"] = float(np.sqrt(np.mean(errors**2)))
+    return out

@@ -1,0 +1,216 @@
+"""MPC, reference sampler and disturbance observer: behaviour on the MPC's own model."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from estimator import NavState
+from estimator import quaternion as quat
+from offboard.disturbance import DisturbanceConfig, DisturbanceEstimator
+from offboard.model import VehicleParams
+from offboard.mpc import NOMINAL_DISTURBANCE, MpcConfig, MpcController
+from offboard.sampler import ReferenceSampler
+from offboard.trajectory import FlatOutputs, Trajectory
+
+PARAMS = VehicleParams()
+
+
+class Circle(Trajectory):
+    """Horizontal circle of ``radius`` at ``speed``, yaw fixed or following the velocity;
+    ``radius=0`` is hover at the centre."""
+
+    name = "test_circle"
+
+    def __init__(self, radius: float, speed: float, duration: float, yaw_follow: bool = False):
+        self.r = radius
+        self.w = speed / radius if radius > 0 else 0.0
+        self._duration = duration
+        self.yaw_follow = yaw_follow
+
+    @property
+    def duration(self) -> float:
+        return self._duration
+
+    def flat(self, t: np.ndarray) -> FlatOutputs:
+        r, w = self.r, self.w
+        c, s, o = np.cos(w * t), np.sin(w * t), np.zeros_like(t)
+        circ = lambda k, a, b: np.stack([r * w**k * a, r * w**k * b, o], -1)  # noqa: E731
+        p = circ(0, c, s) + np.array([0.0, 0.0, 1.0])
+        yaw = (w * t + np.pi / 2) if self.yaw_follow else o
+        yaw_rate = (o + w) if self.yaw_follow else o
+        return FlatOutputs(t, p, circ(1, -s, c), circ(2, -c, -s), circ(3, s, -c), circ(4, c, s), yaw, yaw_rate, o)
+
+
+def fly(controller, trajectory, seconds, x0, d_true=NOMINAL_DISTURBANCE, period=0.01):
+    """Closed loop on the MPC model with the true parameter ``d_true``; returns the
+    position errors (m) and the commands."""
+    x = np.asarray(x0, dtype=float)
+    errors, commands = [], []
+    for i in range(int(round(seconds / period))):
+        t = i * period
+        cmd = controller.update(t, NavState(t=t, p=x[:3].copy(), v=x[3:6].copy(), q=x[6:].copy()), trajectory)
+        commands.append(cmd)
+        x = np.asarray(controller.step(x, np.concatenate([[cmd.thrust], cmd.body_rates]), d_true, period)).ravel()
+        x[6:] = quat.normalize(x[6:])
+        errors.append(np.linalg.norm(x[:3] - trajectory.sample(t + period).p[0]))
+        assert np.all(np.isfinite(x))
+    return np.asarray(errors), commands
+
+
+def on_reference(sampler, t):
+    ref = sampler.window(t)
+    return np.concatenate([ref.p[0], ref.v[0], ref.q[0]])
+
+
+@pytest.fixture(scope="module")
+def mpc():
+    return MpcController(PARAMS, MpcConfig())
+
+
+def test_sampler_window_shape_hold_and_sign_continuity():
+    traj = Circle(2.0, 5.0, duration=1.0, yaw_follow=True)
+    s = ReferenceSampler(traj, 20, 0.05)
+    ref = s.window(0.5)
+    assert all(len(getattr(ref, f)) == 21 for f in ref.__dataclass_fields__)
+    np.testing.assert_allclose(ref.t, 0.5 + 0.05 * np.arange(21))
+    # Past the end the trajectory's last sample is held.
+    np.testing.assert_allclose(ref.p[-1], ref.p[11])
+    assert np.all(np.einsum("ij,ij->i", ref.q[1:], ref.q[:-1]) > 0.0)
+
+
+def test_drag_aware_reference_is_a_trajectory_of_the_mpc_model(mpc):
+    """Integrating the model (with drag) under the reference inputs reproduces the
+    reference states: the flatness feed-forward and the model agree."""
+    traj = Circle(2.0, 6.0, duration=5.0, yaw_follow=False)
+    h = 0.002
+    ref = ReferenceSampler(traj, 500, h, PARAMS.rotor_drag).window(0.3)
+    x = np.concatenate([ref.p[0], ref.v[0], ref.q[0]])
+    for i in range(len(ref) - 1):
+        u = 0.5 * (np.r_[ref.thrust[i], ref.omega[i]] + np.r_[ref.thrust[i + 1], ref.omega[i + 1]])
+        x = np.asarray(mpc.step(x, u, NOMINAL_DISTURBANCE, h)).ravel()
+    # Integration error only; ignoring drag in the feed-forward would be off by about 1 m.
+    np.testing.assert_allclose(x[:3], ref.p[-1], atol=1e-4)
+    np.testing.assert_allclose(x[3:6], ref.v[-1], atol=1e-4)
+    assert quat.angle_between(x[6:], ref.q[-1]) < 1e-4
+
+
+def test_on_reference_the_command_is_the_feed_forward(mpc):
+    traj = Circle(2.0, 5.0, duration=5.0)
+    sampler = ReferenceSampler(traj, 20, 0.05, PARAMS.rotor_drag)
+    mpc.reset()
+    for t in (0.50, 0.51, 0.52):
+        cmd = mpc.update(t, NavState(t, *np.split(on_reference(sampler, t), [3, 6])), traj)
+    ref = sampler.window(0.52)
+    assert cmd.ok
+    assert abs(cmd.thrust - ref.thrust[0]) < 0.05 * ref.thrust[0]
+    np.testing.assert_allclose(cmd.body_rates, ref.omega[0], atol=0.05)
+    np.testing.assert_allclose(cmd.angular_accel, ref.omega_dot[0])
+
+
+def test_converges_to_hover_from_an_offset_within_the_input_bounds(mpc):
+    hover = Circle(0.0, 0.0, duration=10.0)
+    q0 = quat.exp(np.array([0.3, -0.2, 0.8]))
+    mpc.reset()
+    errors, cmds = fly(mpc, hover, 3.0, np.r_[1.0, -0.8, 0.5, 0.5, 0.0, -0.5, q0])
+    assert errors[0] > 1.0 and errors[-1] < 0.01
+    thrust = np.array([c.thrust for c in cmds])
+    rates = np.array([c.body_rates for c in cmds])
+    lo, hi = mpc.thrust_bounds
+    assert np.all((thrust >= lo - 1e-9) & (thrust <= hi + 1e-9))
+    assert np.all(np.abs(rates) <= np.asarray(PARAMS.body_rate_max) + 1e-9)
+    assert all(c.ok for c in cmds)
+
+
+@pytest.mark.parametrize("max_iter", [1, 2])
+def test_thrust_limit_with_ten_percent_mass_error_stays_stable(max_iter):
+    """A circle needing 35 m/s² of the 40 available while the vehicle is 10 % heavier than
+    modelled: the nominal plan runs out of thrust. The loop must stay bounded, and the
+    thrust-scale estimate must find the mass error."""
+    accel, radius = 33.6, 3.0
+    traj = Circle(radius, np.sqrt(accel * radius), duration=6.0)
+    controller = MpcController(PARAMS, MpcConfig(max_iter=max_iter))
+    ref = traj.sample(0.0)
+    x0 = np.r_[ref.p[0] + [0.2, 0.0, 0.0], ref.v[0], ref.q[0]]
+    errors, cmds = fly(controller, traj, 4.0, x0, d_true=np.r_[0.0, 0.0, 0.0, 1.0 / 1.1])
+    assert controller.failures == 0
+    assert np.max(errors[100:]) < 0.25
+    thrust = np.array([c.thrust for c in cmds])
+    # The limit is really reached, and never exceeded.
+    assert np.mean(thrust >= controller.thrust_bounds[1] - 1e-6) > 0.2
+    assert thrust.max() <= controller.thrust_bounds[1] + 1e-9
+    assert abs(controller.disturbance.thrust_scale - 1.0 / 1.1) < 0.01
+
+
+def test_disturbance_estimation_removes_the_steady_error():
+    traj = Circle(2.0, 5.0, duration=6.0)
+    x0 = np.r_[traj.sample(0.0).p[0], traj.sample(0.0).v[0], traj.sample(0.0).q[0]]
+    d_true = np.r_[0.8, -0.5, 0.3, 1.0 / 1.1]
+    rmse = {}
+    for enabled in (True, False):
+        controller = MpcController(PARAMS, MpcConfig(disturbance=DisturbanceConfig(enabled=enabled)))
+        errors, _ = fly(controller, traj, 4.0, x0, d_true=d_true)
+        rmse[enabled] = np.sqrt(np.mean(errors[200:] ** 2))
+    assert rmse[True] < 0.012 and rmse[False] > 4 * rmse[True]
+
+
+def test_solver_failure_returns_a_safe_command_and_is_counted(mpc):
+    traj = Circle(0.0, 0.0, duration=10.0)
+    tilted = quat.exp(np.array([0.4, 0.0, 0.0]))
+    state = NavState(0.0, np.array([0.0, 0.0, 1.0]), np.zeros(3), tilted)
+    mpc.reset()
+    before = mpc.failures
+    mpc.fail_next()
+    cmd = mpc.update(0.0, state, traj)  # no previous plan: attitude steering to the reference
+    assert not cmd.ok and mpc.failures == before + 1
+    assert np.all(np.isfinite(cmd.body_rates)) and cmd.body_rates[0] < 0.0  # rolls back level
+    assert mpc.thrust_bounds[0] <= cmd.thrust <= mpc.thrust_bounds[1]
+
+    good = mpc.update(0.01, NavState(0.01, state.p, state.v, tilted), traj)
+    mpc.fail_next()
+    held = mpc.update(0.02, NavState(0.02, state.p, state.v, tilted), traj)  # previous plan, shifted
+    assert good.ok and not held.ok
+    assert abs(held.thrust - good.thrust) < 2.0 and np.all(np.isfinite(held.body_rates))
+
+    nan_state = NavState(0.03, np.full(3, np.nan), np.zeros(3), tilted)
+    cmd = mpc.update(0.03, nan_state, traj)
+    assert not cmd.ok and np.isfinite(cmd.thrust) and np.all(np.isfinite(cmd.body_rates))
+    assert mpc.failures == before + 3
+
+
+def test_warm_start_saves_iterations():
+    """Mid-flight, the previous plan shifted by the elapsed time is nearly the new optimum;
+    a cold start (reference inputs rolled out from the state) needs more SQP iterations."""
+    traj = Circle(2.0, 5.0, duration=5.0)
+    controller = MpcController(PARAMS, MpcConfig(max_iter=20, tol=1e-6))
+    x0 = np.r_[traj.sample(0.0).p[0] + [0.1, 0.0, 0.0], traj.sample(0.0).v[0], traj.sample(0.0).q[0]]
+    fly(controller, traj, 0.5, x0)
+    warm = controller.iterations[-10:]
+    cold = []
+    for k in range(10):
+        t = 0.4 + 0.01 * k
+        ref = traj.sample(t)
+        fresh = MpcController(PARAMS, MpcConfig(max_iter=20, tol=1e-6)) if k == 0 else fresh
+        fresh.reset()
+        fresh.update(t, NavState(t, ref.p[0] + [0.01, 0.0, 0.0], ref.v[0], ref.q[0]), traj)
+        cold.append(fresh.iterations[-1])
+    assert np.mean(warm) < np.mean(cold)
+
+
+def test_disturbance_estimator_converges_and_stays_bounded():
+    est = DisturbanceEstimator(PARAMS, DisturbanceConfig(accel_max=2.0))
+    rng = np.random.default_rng(1)
+    a_ext, k, h = np.array([0.5, -0.3, 0.2]), 0.9, 0.01
+    v, q = np.zeros(3), quat.IDENTITY
+    for i in range(3000):
+        q = quat.exp(np.array([0.4 * np.sin(0.7 * i * h), 0.4 * np.cos(1.1 * i * h), 0.0]))
+        c = 12.0 + 3.0 * np.sin(0.5 * i * h)
+        R = quat.to_matrix(q)
+        accel = k * c * R[:, 2] - [0, 0, PARAMS.gravity] - R @ (np.asarray(PARAMS.rotor_drag) * (R.T @ v)) + a_ext
+        est.update(NavState(i * h, np.zeros(3), v + rng.normal(0.0, 0.01, 3), q), c if i else None)
+        v = v + accel * h
+    np.testing.assert_allclose(est.accel, a_ext, atol=0.15)
+    assert abs(est.thrust_scale - k) < 0.02
+    for i in range(100):  # a wild stretch of state estimates cannot push it past its bounds
+        est.update(NavState((3000 + i) * h, np.zeros(3), rng.normal(0.0, 30.0, 3), q), 10.0)
+    assert np.all(np.abs(est.accel) <= 2.0)
+    assert est.config.thrust_scale_min <= est.thrust_scale <= est.config.thrust_scale_max
