@@ -76,6 +76,11 @@ def test_sampler_window_shape_hold_and_sign_continuity():
     # Past the end the trajectory's last sample is held.
     np.testing.assert_allclose(ref.p[-1], ref.p[11])
     assert np.all(np.einsum("ij,ij->i", ref.q[1:], ref.q[:-1]) > 0.0)
+    # The interpolation table matches the trajectory between its rows (0.1 mm at 5 ms).
+    exact = traj.sample(ref.t[:10])
+    np.testing.assert_allclose(ref.p[:10], exact.p, atol=1e-4)
+    np.testing.assert_allclose(ref.thrust[:10], exact.thrust, rtol=1e-3)
+    np.testing.assert_allclose(np.cos(ref.yaw[:10] - exact.yaw), 1.0, atol=1e-6)
 
 
 def test_drag_aware_reference_is_a_trajectory_of_the_mpc_model(mpc):
@@ -83,7 +88,7 @@ def test_drag_aware_reference_is_a_trajectory_of_the_mpc_model(mpc):
     reference states: the flatness feed-forward and the model agree."""
     traj = Circle(2.0, 6.0, duration=5.0, yaw_follow=False)
     h = 0.002
-    ref = ReferenceSampler(traj, 500, h, PARAMS.rotor_drag).window(0.3)
+    ref = ReferenceSampler(traj, 500, h, PARAMS.rotor_drag, resolution=h / 4).window(0.3)
     x = np.concatenate([ref.p[0], ref.v[0], ref.q[0]])
     for i in range(len(ref) - 1):
         u = 0.5 * (np.r_[ref.thrust[i], ref.omega[i]] + np.r_[ref.thrust[i + 1], ref.omega[i + 1]])
