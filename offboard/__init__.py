@@ -8,3 +8,8 @@ from .mpc import MpcConfig, MpcController, mpc_benchmark
 from .sampler import ReferenceSampler
 
 __all__ += ["DisturbanceConfig", "DisturbanceEstimator", "MpcConfig", "MpcController", "mpc_benchmark", "ReferenceSampler"]
+from .control import Controller, RateCommand
+from .geometric import GeometricConfig, GeometricController
+from .thrust_model import ThrustModel
+
+__all__ += ["Controller", "RateCommand", "GeometricConfig", "GeometricController", "ThrustModel"]

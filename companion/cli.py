@@ -1,0 +1,106 @@
+"""The ``companion`` command line: experiments, tools and (later) the service itself."""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from . import experiments
+from .config import ConfigError
+from .report import error_table, stats_table, to_json
+
+
+def _experiment_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--trajectory", default="race", help="hover, line, race, circle or a CSV file (rpg format)")
+    p.add_argument("--mode", type=int, default=1, help="trajectory mode (race 1-3, circle 1-2)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--delay", type=float, default=0.0, help="GNSS latency in seconds (compensated unless --no-compensation)")
+    p.add_argument("--no-compensation", action="store_true", help="tell the estimator the GNSS has no latency")
+    p.add_argument("--noise", action="append", default=[], metavar="KEY=VALUE", help="sensor override, e.g. gnss.sigma=0.05")
+    p.add_argument("--preset", default=None, help="estimator noise preset (see estimator.presets)")
+    p.add_argument("--config", action="append", default=[], type=Path, help="extra TOML merged over the defaults")
+    p.add_argument("--fault", action="append", default=[], metavar="KIND@T[:DURATION]")
+    p.add_argument("--plot", type=Path, default=None, metavar="DIR", help="write PNG plots here")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="companion", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("trajectory", help="statistics / CSV export of a trajectory")
+    p.add_argument("name", help="hover, line, race, circle or a CSV file")
+    p.add_argument("--mode", type=int, default=1)
+    p.add_argument("--csv", type=Path, default=None, metavar="OUT", help="export in the rpg/agilicious format")
+    p.add_argument("--dt", type=float, default=0.01, help="CSV sample period (s)")
+    p.add_argument("--json", action="store_true")
+
+    p = sub.add_parser("fly", help="closed-loop lockstep experiment (thesis 5.5)")
+    _experiment_args(p)
+    p.add_argument("--state", choices=("truth", "ekf"), default="truth")
+    p.add_argument("--controller", choices=("mpc", "geometric"), default="mpc")
+    p.add_argument("--compare", action="store_true", help="also fly the --state truth benchmark and print both")
+
+    p = sub.add_parser("estimate", help="open-loop estimation experiment (thesis 5.4)")
+    _experiment_args(p)
+
+    p = sub.add_parser("bench", help="estimator, lockstep and MPC timing")
+    p.add_argument("--seconds", type=float, default=20.0)
+    p.add_argument("--json", action="store_true")
+    return parser
+
+
+def _print_result(result: dict, args, title: str, prefixes: list[str], benchmark: dict | None = None) -> None:
+    if args.json:
+        print(to_json(result))
+        return
+    for prefix in prefixes:
+        if f"{prefix}_position_rmse_m" in result:
+            print(error_table(result, prefix, f"{title}: {prefix} error", benchmark if prefix == "tracking" else None))
+            print()
+    for key in ("completed", "crashed", "mpc_solve_ms_median", "mpc_solve_ms_p99", "wall_s"):
+        if key in result and result[key] is not None:
+            v = result[key]
+            print(f"{key:28s}{v:.3f}" if isinstance(v, float) else f"{key:28s}{v}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        if args.command == "trajectory":
+            traj = experiments.load_trajectory(args.name, args.mode)
+            stats = experiments.trajectory_stats(traj)
+            if args.csv is not None:
+                experiments.export_trajectory(traj, args.csv, args.dt)
+            if args.json:
+                print(to_json(stats))
+            else:
+                print(stats_table(stats, f"Trajectory {traj.name} (mode {args.mode})"))
+                if args.csv is not None:
+                    print(f"written {args.csv}")
+        elif args.command == "fly":
+            result, benchmark = experiments.run_fly(args)
+            title = f"{args.trajectory} mode {args.mode}, {args.controller}, state {args.state}, delay {args.delay} s"
+            _print_result(result, args, title, ["tracking", "estimation"], benchmark)
+        elif args.command == "estimate":
+            result = experiments.run_estimate(args)
+            title = f"{args.trajectory} mode {args.mode}, delay {args.delay} s"
+            _print_result(result, args, title, ["estimation"])
+        elif args.command == "bench":
+            result = experiments.run_bench(args.seconds)
+            if args.json:
+                print(to_json(result))
+            else:
+                for k, v in result.items():
+                    print(f"{k:32s}{v:.3f}" if isinstance(v, float) else f"{k:32s}{v}")
+    except ConfigError as e:
+        print(f"companion: configuration error: {e}", file=sys.stderr)
+        return 2
+    except (FileNotFoundError, ValueError) as e:
+        print(f"companion: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,153 @@
+"""The experiment commands (``fly``, ``estimate``, ``bench``, ``trajectory``): settings from
+TOML, the pieces built from them, a lockstep run, its metrics."""
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from estimator import AttitudeSample, Estimator, EstimatorConfig, GnssFix, MagSample
+from offboard import GeometricConfig, GeometricController, MpcConfig, MpcController, VehicleParams
+
+from offboard.library import make_trajectory
+from offboard.stats import trajectory_statistics
+from offboard.thrust_model import ThrustModel
+from sitl import SimConfig, lockstep_speed
+from sitl.lockstep import LockstepConfig, flight_metrics, fly
+
+from .config import CONFIG_DIR, ConfigError, apply_overrides, build, load_toml, merge
+
+DEFAULT_FILES = ("vehicle.toml", "sitl.toml", "estimator.toml", "controller.toml")
+
+
+@dataclass(frozen=True)
+class ExperimentSettings:
+    """Everything a lockstep experiment is built from; one TOML table per field."""
+
+    vehicle: VehicleParams = field(default_factory=VehicleParams)
+    thrust: ThrustModel = field(default_factory=ThrustModel)
+    sim: SimConfig = field(default_factory=SimConfig)
+    lockstep: LockstepConfig = field(default_factory=LockstepConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    geometric: GeometricConfig = field(default_factory=GeometricConfig)
+    mpc: MpcConfig = field(default_factory=MpcConfig)
+
+
+def load_settings(extra: list[Path] = (), sim_overrides: list[str] = (), overrides: list[str] = ()) -> ExperimentSettings:
+    """Defaults from ``config/`` merged with ``extra`` files, then ``--noise`` overrides
+    (keys relative to ``[sim]``) and general overrides (dotted from the top).
+
+    Each file is validated on its own first, so an error names the file it is in.
+    """
+    table: dict = {}
+    for path in [CONFIG_DIR / name for name in DEFAULT_FILES] + list(extra):
+        t = load_toml(path)
+        build(ExperimentSettings, t, str(path))
+        table = merge(table, t)
+    if sim_overrides:
+        table["sim"] = apply_overrides(table.get("sim", {}), sim_overrides)
+        build(ExperimentSettings, table, "--noise")
+    table = apply_overrides(table, overrides)
+    settings = build(ExperimentSettings, table, "configuration")
+    # One source of truth for the airframe: the simulator flies the configured vehicle.
+    return dataclasses.replace(settings, sim=dataclasses.replace(settings.sim, vehicle=settings.vehicle))
+
+
+def load_trajectory(name: str, mode: int = 1):
+    if name.endswith(".csv") or Path(name).is_file():
+        from offboard.csvtraj import SampledTrajectory
+
+        path = Path(name)
+        if not path.is_file():
+            raise FileNotFoundError(f"no trajectory file {path}")
+        return SampledTrajectory.from_csv(path)
+    return make_trajectory(name, mode)
+
+
+def trajectory_stats(traj) -> dict:
+    return trajectory_statistics(traj)
+
+
+def export_trajectory(traj, path: Path, dt: float) -> None:
+    from offboard.csvtraj import export_csv
+
+    export_csv(traj, path, dt=dt)
+
+
+def _settings_for(args) -> ExperimentSettings:
+    settings = load_settings(args.config, args.noise)
+    sim = dataclasses.replace(settings.sim, gnss=dataclasses.replace(settings.sim.gnss, latency=args.delay))
+    est = settings.estimator
+    if args.preset:
+        est = dataclasses.replace(est, preset=args.preset)
+    # The estimator is told the latency a careful integrator would configure: the true
+    # one, unless the experiment is to show what leaving it uncompensated costs.
+    est = dataclasses.replace(est, gnss_latency_s=0.0 if args.no_compensation else args.delay)
+    return dataclasses.replace(settings, sim=sim, estimator=est)
+
+
+def _estimator_latency(settings: ExperimentSettings) -> dict[type, float]:
+    e = settings.estimator
+    return {GnssFix: e.gnss_latency_s, MagSample: e.mag_latency_s, AttitudeSample: e.attitude_latency_s}
+
+
+def _controller(name: str, settings: ExperimentSettings):
+    if name == "geometric":
+        return GeometricController(settings.vehicle, settings.geometric)
+    if name == "mpc":
+        return MpcController(settings.vehicle, settings.mpc)
+    raise ValueError(f"unknown controller {name!r}: mpc or geometric")
+
+
+def _run(args, settings: ExperimentSettings, state_source: str, with_estimator: bool, plot_tracking: bool = True):
+    traj = load_trajectory(args.trajectory, args.mode)
+    estimator = Estimator(settings.estimator) if with_estimator else None
+    log = fly(
+        traj, settings.sim, _controller(getattr(args, "controller", "geometric"), settings), settings.thrust,
+        estimator=estimator, estimator_latency=_estimator_latency(settings), state_source=state_source,
+        seed=args.seed, config=settings.lockstep,
+    )
+    if args.plot is not None:
+        from .plots import write_plots
+
+        write_plots(log, traj, args.plot, estimation=with_estimator, tracking=plot_tracking)
+    return log, traj
+
+
+def run_fly(args) -> tuple[dict, dict | None]:
+    settings = _settings_for(args)
+    log, traj = _run(args, settings, args.state, with_estimator=args.state == "ekf")
+    result = flight_metrics(log, traj)
+    result["estimator_health"] = log.estimator_health
+    benchmark = None
+    if args.compare and args.state == "ekf":
+        blog, _ = _run(args, settings, "truth", with_estimator=False)
+        benchmark = flight_metrics(blog, traj)
+        result.update({f"benchmark_{k}": v for k, v in benchmark.items() if k.startswith("tracking_")})
+    return result, benchmark
+
+
+def run_estimate(args) -> dict:
+    """Thesis 5.4: the geometric baseline flies on truth; the estimator runs alongside."""
+    settings = _settings_for(args)
+    args.controller = "geometric"
+    log, traj = _run(args, settings, "truth", with_estimator=True, plot_tracking=False)
+    m = flight_metrics(log, traj)
+    out = {k: v for k, v in m.items() if k.startswith("estimation_")}
+    out.update({"completed": m["completed"], "crashed": m["crashed"], "wall_s": m["wall_s"]})
+    out["estimator_health"] = log.estimator_health
+    return out
+
+
+def run_bench(seconds: float = 20.0) -> dict:
+    from estimator import benchmark as ekf_benchmark
+    from offboard import mpc_benchmark
+
+    out: dict = {}
+    out.update(ekf_benchmark(seconds=seconds, delay=0.4))
+    out["lockstep_realtime_factor"] = lockstep_speed(seconds=min(seconds, 10.0))
+    t0 = time.perf_counter()
+    out.update(mpc_benchmark())
+    out["mpc_bench_wall_s"] = time.perf_counter() - t0
+    return out
