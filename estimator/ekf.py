@@ -132,6 +132,13 @@ def quat_exp(rx: float, ry: float, rz: float) -> tuple:
     return (math.cos(0.5 * angle), s * rx, s * ry, s * rz)
 
 
+def cross_matrix(v: np.ndarray) -> np.ndarray:
+    """``[v]x`` (3, 3) of one vector (3,); the scalar build beats the vectorised
+    ``quaternion.skew`` by 10x for a single vector."""
+    x, y, z = v.tolist()
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
 def _matrix(q: tuple) -> np.ndarray:
     return np.array(_matrix_rows(q)).reshape(3, 3)
 
@@ -301,7 +308,7 @@ class ErrorStateEKF:
         """Normalised innovation squared ``rᵀ S⁻¹ r`` with ``S = H P Hᵀ + R``; also
         returns ``P Hᵀ`` (15, m) and ``S⁻¹`` for the update."""
         PHt = P @ inn.H.T
-        S_inv = np.linalg.inv(inn.H @ PHt + inn.R)
+        S_inv = inverse_spd(inn.H @ PHt + inn.R)
         r = inn.residual
         return float(r @ S_inv @ r), PHt, S_inv
 
@@ -323,24 +330,50 @@ class ErrorStateEKF:
         if recover:
             PHt = P @ inn.H.T
             dx0 = PHt @ np.linalg.solve(inn.H @ PHt, inn.residual)
-            dx0[list(inn.frozen)] = 0.0
+            for i in inn.frozen:
+                dx0[i] = 0.0
             P = P + np.outer(dx0, dx0)
         nis, PHt, S_inv = self.nis(P, inn)
         if gate is not None and nis > gate and not recover:
             return x, P, False, nis
         K = PHt @ S_inv
-        if inn.frozen:
-            K[list(inn.frozen), :] = 0.0
-        A = np.eye(N_ERR) - K @ inn.H
-        P = A @ P @ A.T + K @ inn.R @ K.T
+        for i in inn.frozen:
+            K[i] = 0.0
         dx = K @ inn.residual
         x = inject(x, dx)
-        half = 0.5 * dx[TH]
-        if half @ half > 1e-18:
-            G = np.eye(N_ERR)
-            G[TH, TH] += np.array([[0.0, -half[2], half[1]], [half[2], 0.0, -half[0]], [-half[1], half[0], 0.0]])
-            P = G @ P @ G.T
-        return x, 0.5 * (P + P.T), True, nis
+        # Joseph form with the reset folded in: P <- G [(I-KH) P (I-KH)ᵀ + K R Kᵀ] Gᵀ,
+        # G = I + E where E = [δθ/2]x sits in the attitude rows only, so G A and G K are
+        # row-block corrections of A and K.
+        hx, hy, hz = (0.5 * dx[TH]).tolist()
+        E = np.array([[0.0, -hz, hy], [hz, 0.0, -hx], [-hy, hx, 0.0]])
+        A = _EYE - K @ inn.H
+        A[TH] += E @ A[TH]
+        K[TH] += E @ K[TH]
+        P = A @ P @ A.T
+        P += K @ inn.R @ K.T
+        P += P.T
+        P *= 0.5
+        return x, P, True, nis
+
+
+def inverse_spd(S: np.ndarray) -> np.ndarray:
+    """Inverse of a small symmetric positive-definite matrix; closed form up to 3x3 (the
+    innovation sizes here), where ``np.linalg.inv``'s call overhead would dominate."""
+    m = S.shape[0]
+    if m == 1:
+        return 1.0 / S
+    if m == 2:
+        (a, b), (_, d) = S.tolist()
+        return np.array([[d, -b], [-b, a]]) / (a * d - b * b)
+    if m == 3:
+        (a, b, c), (_, e, f), (_, _, i) = S.tolist()
+        A, B, C = e * i - f * f, c * f - b * i, b * f - c * e
+        return np.array([[A, B, C], [B, a * i - c * c, b * c - a * f], [C, b * c - a * f, a * e - b * b]]) / (
+            a * A + b * B + c * C)
+    return np.linalg.inv(S)
+
+
+_EYE = np.eye(N_ERR)
 
 
 def inject(x: State, dx: np.ndarray) -> State:

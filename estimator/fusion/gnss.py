@@ -2,7 +2,8 @@
 
 Model: ``z = p(t) + R(t) l + n``, ``l`` the antenna position in body FLU (m). With the
 world-frame attitude error ``R_true l = R l - [R l]x δθ``, and ``t = t_node + dt``:
-``H = [I, -[R l]x, dt I, 0, 0]``.
+``H = [I, -[R l]x, dt I, R [l]x dt, 0]`` (the gyro-bias term: the attitude is carried
+over dt with the bias-corrected rate).
 
 Noise: the receiver's 1-σ (GST) scaled by ``gnss_sigma_scale``, but never below a floor that
 depends on the fix quality — a receiver that claims 1 cm in RTK-float is not believed.
@@ -13,9 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..ekf import N_ERR, Innovation, Nominal, NoiseParams
+from ..ekf import N_ERR, Innovation, Nominal, NoiseParams, cross_matrix
 from ..measurements import FixQuality, GnssFix
-from ..quaternion import skew
 
 QUALITY_FLOOR_M = {
     FixQuality.RTK_FIXED: 0.0,  # the configured floor alone
@@ -26,6 +26,11 @@ QUALITY_FLOOR_M = {
     FixQuality.DEAD_RECKONING: 10.0,
 }
 """Smallest 1-σ (m) believed for each fix quality, typical of u-blox-class receivers."""
+
+
+_H_TEMPLATE = np.zeros((3, N_ERR))
+_H_TEMPLATE[:, 0:3] = _H_TEMPLATE[:, 6:9] = np.eye(3)
+_H_TEMPLATE.flags.writeable = False
 
 
 def sigma(fix: GnssFix, noise: NoiseParams) -> np.ndarray | None:
@@ -45,10 +50,11 @@ def innovation(nom: Nominal, dt: float, fix: GnssFix, lever_arm: np.ndarray,
     s = sigma(fix, noise)
     if s is None or not np.all(np.isfinite(fix.position)):
         return None
-    arm_w = nom.rotation_at(dt) @ lever_arm
-    H = np.zeros((3, N_ERR))
-    H[:, 0:3] = np.eye(3)
-    H[:, 3:6] = -skew(arm_w)
-    H[:, 6:9] = dt * np.eye(3)
+    R = nom.rotation_at(dt)
+    arm_w = R @ lever_arm
+    H = _H_TEMPLATE.copy()
+    H[:, 3:6] = -cross_matrix(arm_w)
+    H[:, 6:9] *= dt
+    H[:, 9:12] = (dt * R) @ cross_matrix(lever_arm)
     residual = np.asarray(fix.position, dtype=float) - (nom.position_at(dt) + arm_w)
     return Innovation(residual, H, np.diag(s * s))

@@ -13,9 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..ekf import N_ERR, Innovation, Nominal, NoiseParams
+from ..ekf import N_ERR, Innovation, Nominal, NoiseParams, cross_matrix
 from ..measurements import GnssFix
-from ..quaternion import skew
 
 
 def innovation(nom: Nominal, dt: float, fix: GnssFix, lever_arm: np.ndarray,
@@ -30,8 +29,8 @@ def innovation(nom: Nominal, dt: float, fix: GnssFix, lever_arm: np.ndarray,
     arm_vel_w = R @ np.cross(nom.omega, lever_arm)
     H = np.zeros((2, N_ERR))
     H[:, 6:8] = np.eye(2)
-    H[:, 3:6] = -skew(arm_vel_w)[:2]
-    H[:, 9:12] = (R @ skew(lever_arm))[:2]
+    H[:, 3:6] = -cross_matrix(arm_vel_w)[:2]
+    H[:, 9:12] = (R @ cross_matrix(lever_arm))[:2]
     s = max(fix.velocity_sigma or 0.0, noise.gnss_velocity_sigma)
     residual = measured - (nom.v[:2] + arm_vel_w[:2])
     return Innovation(residual, H, s * s * np.eye(2))
