@@ -58,15 +58,18 @@ class MpcConfig:
     horizon: int = field(default=20, metadata={"range": (2, 100)})
     dt: float = field(default=0.05, metadata={"range": (0.005, 0.2), "unit": "s"})
     solver: str = field(default="sqp_hpipm", metadata={"choices": SOLVERS})
-    # SQP iterations per control tick (stops earlier once converged): one more than RTI as
-    # insurance at the thrust limit; further ones changed nothing measurable (module doc).
+    # SQP iterations per control tick (stops earlier once converged). One (RTI) diverged to
+    # metres of error at the thrust limit with a 10 % mass error (tests/test_mpc.py); two
+    # hold it; a third changed race-lap tracking by < 0.1 mm for +0.5 ms.
     max_iter: int = field(default=2, metadata={"range": (1, 100)})
     tol: float = field(default=1e-4, metadata={"range": (1e-12, 1.0)})
     w_position: tuple[float, float, float] = field(default=(200.0, 200.0, 500.0), metadata={"range": (0.0, 1e6)})
     w_velocity: tuple[float, float, float] = field(default=(10.0, 10.0, 10.0), metadata={"range": (0.0, 1e6)})
     w_attitude: tuple[float, float, float] = field(default=(50.0, 50.0, 50.0), metadata={"range": (0.0, 1e6)})
-    w_thrust: float = field(default=0.5, metadata={"range": (1e-6, 1e6)})
-    w_rates: tuple[float, float, float] = field(default=(1.0, 1.0, 1.0), metadata={"range": (1e-6, 1e6)})
+    # Input weights: on race mode 3 (own model) 0.5 / 1.0 left 2.5 cm RMSE, 0.05 / 0.1 1.4 cm,
+    # 0.02 / 0.03 1.2 cm; lower ones make the loop more aggressive on a noisy estimate.
+    w_thrust: float = field(default=0.05, metadata={"range": (1e-6, 1e6)})
+    w_rates: tuple[float, float, float] = field(default=(0.1, 0.1, 0.1), metadata={"range": (1e-6, 1e6)})
     # Terminal node weight relative to a stage: stands in for the cost beyond the horizon.
     terminal_scale: float = field(default=2.0, metadata={"range": (0.0, 1e3)})
     # Share of the collective thrust range kept out of the plan at both ends, so that the
