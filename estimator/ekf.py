@@ -68,7 +68,7 @@ class NoiseParams:
     attitude_sigma: float = field(default=math.radians(0.5), metadata={"range": (1e-4, 1.0), "unit": "rad"})
     # The FC attitude comes from the same gyro as our prediction, so its errors are not
     # independent of ours; inflating its R is the honest first-order treatment.
-    attitude_inflation: float = field(default=2.0, metadata={"range": (1.0, 100.0)})
+    attitude_inflation: float = field(default=1.5, metadata={"range": (1.0, 100.0)})
     mag_sigma: float = field(default=0.05, metadata={"range": (1e-4, 1.0), "unit": "unit field"})
 
 
@@ -317,10 +317,12 @@ class ErrorStateEKF:
         """Gated measurement update; returns ``(x, P, accepted, nis)``.
 
         ``gate`` is the chi-square threshold on the NIS (None: ungated). ``recover`` first
-        inflates P along the correction that would explain the whole residual,
-        ``δx₀ = P Hᵀ (H P Hᵀ)⁻¹ r``, by ``δx₀ δx₀ᵀ``: after sustained rejection the filter
-        admits it may be wrong by exactly that much, and the update then always passes
-        (its NIS becomes a / (1 + a) < 1).
+        inflates P by ``δx₀ δx₀ᵀ``, ``δx₀ = W Hᵀ (H W Hᵀ)⁻¹ r`` the smallest correction of the
+        directly measured states that explains the whole residual (``W = diag(P)``, zero
+        for frozen states; without the correlations, so that e.g. a position jump is not
+        read as a velocity error): after sustained rejection the filter admits it may be
+        wrong by exactly that much, and the update then always passes (``H δx₀ = r``, so
+        its NIS becomes a / (1 + a) < 1).
 
         The gain rows of ``inn.frozen`` are zeroed; the Joseph form keeps P the true
         covariance for that suboptimal gain. The correction is injected into the nominal
@@ -328,10 +330,11 @@ class ErrorStateEKF:
         (``G_θ = I + [δθ/2]x`` for the world-frame error).
         """
         if recover:
-            PHt = P @ inn.H.T
-            dx0 = PHt @ np.linalg.solve(inn.H @ PHt, inn.residual)
+            w = np.diag(P).copy()
             for i in inn.frozen:
-                dx0[i] = 0.0
+                w[i] = 0.0
+            WHt = w[:, None] * inn.H.T
+            dx0 = WHt @ np.linalg.solve(inn.H @ WHt, inn.residual)
             P = P + np.outer(dx0, dx0)
         nis, PHt, S_inv = self.nis(P, inn)
         if gate is not None and nis > gate and not recover:

@@ -58,7 +58,7 @@ class EstimatorConfig:
     use_gnss_velocity: bool = True
     use_attitude: bool = True
     gnss_velocity_min_speed_mps: float = field(default=1.0, metadata={"range": (0.0, 100.0)})
-    attitude_interval_s: float = field(default=0.1, metadata={"range": (0.0, 10.0)})
+    attitude_interval_s: float = field(default=0.04, metadata={"range": (0.0, 10.0)})
     gate_probability: float = field(default=0.9999, metadata={"range": (0.5, 1.0 - 1e-12)})
     recovery_rejections: int = field(default=10, metadata={"range": (1, 10000)})
     recovery_time_s: float = field(default=2.0, metadata={"range": (0.01, 600.0)})

@@ -8,7 +8,7 @@ they map onto this filter's densities as follows (``dt = 0.003 s``):
 - ``R_pos`` (m², fixed position variance) -> ``gnss_sigma_floor = √R_pos`` with
   ``gnss_sigma_scale = 0``: the thesis ignored the receiver's reported accuracy.
 - ``R_att`` (variance of each quaternion component; the vector part is ≈ θ/2) ->
-  ``attitude_sigma = 2 √R_att``, no inflation. The thesis' attitude measurement held
+  ``attitude_sigma = 2 √R_att`` (clipped to 1 rad), no inflation. The thesis' attitude measurement held
   magnetometer yaw with the same variance: a heading σ of ``2 √R_att`` is a unit-field σ
   of ``√R_att`` at a 60° inclination (horizontal share 0.5) -> ``mag_sigma = √R_att``.
 - ``R_acc``, ``R_omega`` (per-sample variances of the IMU, entering through ``dt G``) ->
@@ -25,9 +25,10 @@ endorsed.
 
 ``default`` is derived from the sensor specification (thesis Tables 8-9): gyro 1°/s white
 per 400 Hz sample (0.0175 · √0.0025 = 8.7e-4 rad/s/√Hz), accelerometer 0.1 m/s² per sample
-(5e-3 m/s²/√Hz), RTK σ from the receiver (1 cm) with a 5 mm floor, FC attitude 0.5° doubled
-for its correlation with our own gyro, magnetometer 0.05 of the unit field, small bias walks
-and no artificial process noise.
+(5e-3 m/s²/√Hz), RTK σ from the receiver (1 cm) with a 5 mm floor, FC attitude 0.5° widened
+1.5x for its correlation with our own gyro (and fused at most every 40 ms by the facade:
+the information of ≈ 11 independent samples per second), magnetometer 0.05 of the unit
+field, small bias walks and no artificial process noise.
 """
 from __future__ import annotations
 
