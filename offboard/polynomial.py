@@ -120,7 +120,7 @@ class PiecewisePolynomial:
 
 @dataclass(frozen=True)
 class TimeAllocation:
-    """Limits and iteration settings for segment-time allocation (SI, rad/s)."""
+    """Limits and iteration settings for segment-time allocation (SI)."""
 
     v_max: float = field(default=5.0, metadata={"range": (0.1, 50.0), "unit": "m/s"})
     a_max: float = field(default=10.0, metadata={"range": (0.1, 100.0), "unit": "m/s^2"})
