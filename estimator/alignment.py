@@ -14,9 +14,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import quaternion as quat
-from .ekf import BA, BG, GRAVITY, N_ERR, P_, TH, V, State
+from .ekf import BA, BG, GRAVITY, N_ERR, P_, TH, V, NoiseParams, State
 from .fusion import gnss
-from .ekf import NoiseParams
 from .magcal import MagCalibration
 from .measurements import GnssFix
 

@@ -299,8 +299,9 @@ class ErrorStateEKF:
         """One IMU step: nominal mean and ``P1 = Φ P Φᵀ + Q(dt)`` (a new array)."""
         x1, R, a_w = predict_mean(x, u0, u1, dt)
         phi = self.transition(R, a_w, dt)
-        P1 = np.dot(np.dot(phi, P), phi.T)
-        P1 += self.process_noise(dt)
+        P1 = phi @ P @ phi.T
+        Q = self._q_cache.get(dt)
+        P1 += Q if Q is not None else self.process_noise(dt)
         return x1, P1
 
     @staticmethod

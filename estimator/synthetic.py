@@ -246,7 +246,7 @@ def evaluate(estimator, run: SyntheticRun, record_every: int = 4) -> RunErrors:
 def benchmark(seconds: float = 20.0, delay: float = 0.4) -> dict:
     """Wall-clock cost of the estimator on a synthetic race-like run: 400 Hz IMU, 5 Hz RTK
     delayed by ``delay`` s, magnetometer every 0.44 s, FC attitude at 50 Hz (fused at
-    the configured 10 Hz). Returns ``ekf_realtime_factor`` (simulated s per wall s),
+    the configured 25 Hz). Returns ``ekf_realtime_factor`` (simulated s per wall s),
     ``ekf_us_per_imu`` (propagation alone) and ``ekf_us_per_delayed_update`` (one delayed
     fix including its re-propagation over ``delay`` s)."""
     from .facade import Estimator, EstimatorConfig
