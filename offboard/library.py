@@ -54,6 +54,8 @@ class RaceConfig:
     end: Vec3 = field(default=(0.0, 0.0, 1.0), metadata={"range": (-1e4, 1e4), "unit": "m"})
     gates: tuple[Vec3, ...] = field(default=(), metadata={"range": (-1e4, 1e4), "unit": "m"})
     heading_blend_speed: float = field(default=1.0, metadata={"range": (0.01, 20.0), "unit": "m/s"})
+    # Altitude floor of the planned path (m): the gates are near the ground.
+    z_min: float | None = field(default=0.5, metadata={"range": (-1e4, 1e4), "unit": "m"})
     modes: tuple[RaceMode, ...] = (RaceMode(),)
 
 
@@ -200,7 +202,8 @@ class CircleTrajectory(Trajectory):
 def _plan_race(race: RaceConfig, mode: RaceMode) -> Trajectory:
     waypoints = np.array([race.start, *race.gates, race.end])
     alloc = TimeAllocation(
-        v_max=mode.v_max, a_max=mode.a_max, thrust_min=mode.thrust_min, heading_blend_speed=race.heading_blend_speed
+        v_max=mode.v_max, a_max=mode.a_max, thrust_min=mode.thrust_min, heading_blend_speed=race.heading_blend_speed,
+        z_min=race.z_min,
     )
     return plan_min_snap(waypoints, alloc, yaw=None, name="race")
 

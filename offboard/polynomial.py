@@ -135,6 +135,14 @@ class TimeAllocation:
     gain: float = field(default=0.7, metadata={"range": (0.05, 1.0)})
     samples_per_segment: int = field(default=128, metadata={"range": (8, 4096)})
     heading_blend_speed: float = field(default=1.0, metadata={"range": (0.01, 20.0), "unit": "m/s"})
+    # Largest downward acceleration (m/s²). Below -g the thrust axis must point under the
+    # horizon (the vehicle flies inverted), where any yaw-parametrised attitude has its
+    # singular direction and the body rates spike; None: unbounded.
+    a_down_max: float | None = field(default=None, metadata={"range": (0.1, 100.0), "unit": "m/s^2"})
+    # Lowest altitude the path may reach (world z, m); None: unbounded. Free interior
+    # velocities let a minimum-snap path swing far below its waypoints between two low
+    # gates, into the ground.
+    z_min: float | None = None
 
 
 def heading_knots(waypoints: np.ndarray, spline: PiecewisePolynomial, blend_speed: float) -> np.ndarray:
@@ -211,6 +219,8 @@ def _violation_ratios(spline: PiecewisePolynomial, alloc: TimeAllocation, gravit
         np.sqrt(np.linalg.norm(a, axis=-1) / alloc.a_max),
         _thrust_floor_ratio(a, c, alloc.thrust_min, gravity),
     ]
+    if alloc.a_down_max is not None:
+        ratios.append(np.sqrt(np.maximum(-a[:, 2], 0.0) / alloc.a_down_max))
     return np.maximum.reduce(ratios).reshape(t.shape).max(axis=-1)
 
 
@@ -225,12 +235,47 @@ def plan_min_snap(
     segment durations allocated to the limits of ``alloc``.
 
     ``yaw=None`` makes yaw follow the direction of travel (module doc); a float holds it.
+    With ``alloc.z_min`` set, every segment that dips below it gets its chord midpoint as an
+    extra waypoint and the plan is redone (corridor constraint by waypoint insertion), until
+    none does; the given waypoints are all still passed.
+    """
+    w = np.asarray(waypoints, dtype=float)
+    for _ in range(_MAX_INSERTION_ROUNDS):
+        T = _allocate_times(w, alloc, gravity)
+        if alloc.z_min is None:
+            break
+        spline = PiecewisePolynomial(min_snap_coefficients(w, T), T)
+        low = _segments_below(spline, alloc.z_min, alloc.samples_per_segment)
+        if not low.any():
+            break
+        mids = 0.5 * (w[:-1] + w[1:])
+        w = np.insert(w, np.flatnonzero(low) + 1, mids[low], axis=0)
+    else:
+        raise ValueError(f"cannot keep the path above z = {alloc.z_min} m through these waypoints")
+    traj = _build(w, T, yaw, alloc, name)
+    traj.gravity = gravity
+    return traj
+
+
+_MAX_INSERTION_ROUNDS = 8
+
+
+def _segments_below(spline: PiecewisePolynomial, z_min: float, samples: int) -> np.ndarray:
+    """Mask (M,) of the segments whose altitude goes below ``z_min``."""
+    u = np.linspace(0.0, 1.0, samples)
+    t = (spline.knots[:-1, None] + np.diff(spline.knots)[:, None] * u).ravel()
+    z = spline.derivatives(t, 0)[0][:, 2].reshape(-1, samples)
+    return z.min(axis=1) < z_min
+
+
+def _allocate_times(w: np.ndarray, alloc: TimeAllocation, gravity: float) -> np.ndarray:
+    """Segment durations (M,) meeting the limits of ``alloc``.
+
     Durations are scaled per segment by their violation ratio. Each iterate is made feasible
     by a uniform rescale by its worst ratio, and the feasible iterate of least total
     duration is returned: a segment whose peak sits at a knot is driven by its neighbours,
     and stretching it does not lower that peak, so the raw iteration may drift.
     """
-    w = np.asarray(waypoints, dtype=float)
     dist = np.linalg.norm(np.diff(w, axis=0), axis=-1)
     if np.any(dist <= 0.0):
         raise ValueError("consecutive waypoints must differ")
@@ -254,6 +299,4 @@ def plan_min_snap(
             break
         T = T * np.clip(r, 1.0 / _MAX_STEP, _MAX_STEP) ** alloc.gain
     # v and a scale exactly under the rescale, so the worst segment touches its limit.
-    traj = _build(w, best, yaw, alloc, name)
-    traj.gravity = gravity
-    return traj
+    return best

@@ -153,7 +153,10 @@ def test_race_passes_its_waypoints_and_line_its_ends():
 
     cfg = load_library_config().race
     wp = np.array([cfg.start, *cfg.gates, cfg.end])
-    np.testing.assert_allclose(race.sample(race.waypoint_times).p, wp, atol=1e-6)
+    # Every gate is passed (the planner may add waypoints of its own to stay above ground).
+    knots = race.sample(race.waypoint_times).p
+    assert np.all(np.min(np.linalg.norm(knots[None] - wp[:, None], axis=-1), axis=1) < 1e-6)
+    assert race.sample(race.times(0.005)).p[:, 2].min() >= cfg.z_min - 1e-9
     line = make_trajectory("line")
     np.testing.assert_allclose(line.sample(np.array([0.0, line.duration])).p, [[5, 0, 1], [-5, 0, 1]], atol=1e-9)
     np.testing.assert_allclose(make_trajectory("hover").sample(3.0).p, [[0.0, 0.0, 1.0]])
