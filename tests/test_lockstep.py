@@ -1,0 +1,81 @@
+"""Closed-loop lockstep flights through the whole stack: world, FC, sensors, EKF, controllers."""
+import json
+from dataclasses import replace
+
+import pytest
+
+from companion.cli import main
+from companion.experiments import load_settings
+from estimator import AttitudeSample, Estimator, GnssFix, MagSample
+from offboard import GeometricController, MpcController
+from offboard.library import make_trajectory
+from sitl.lockstep import LockstepConfig, flight_metrics, fly
+
+DESIGN_KEYS = {
+    f"{kind}_{axis}_rmse_m" for kind in ("tracking", "estimation") for axis in ("x", "y", "z", "position", "position3d")
+} | {
+    f"{kind}_{axis}_rmse_deg" for kind in ("tracking", "estimation") for axis in ("roll", "pitch", "yaw", "attitude", "attitude_geodesic")
+} | {"mpc_solve_ms_median", "mpc_solve_ms_p99", "mpc_solve_ms_max", "completed", "crashed", "wall_s",
+     "ref_avg_velocity_mps", "ref_max_velocity_mps", "ref_max_acceleration_mps2", "ref_max_rate_dps", "ref_duration_s"}
+
+
+def _fly(trajectory, controller, state="truth", delay=0.0, compensate=True, seed=0):
+    s = load_settings()
+    sim = replace(s.sim, gnss=replace(s.sim.gnss, latency=delay))
+    est_cfg = replace(s.estimator, gnss_latency_s=delay if compensate else 0.0)
+    latency = {GnssFix: est_cfg.gnss_latency_s, MagSample: 0.0, AttitudeSample: 0.0}
+    ctrl = GeometricController(s.vehicle, s.geometric) if controller == "geometric" else MpcController(s.vehicle, s.mpc)
+    log = fly(trajectory, sim, ctrl, s.thrust, estimator=Estimator(est_cfg), estimator_latency=latency,
+              state_source=state, seed=seed, config=LockstepConfig(keep_measurements=False))
+    return flight_metrics(log, trajectory)
+
+
+@pytest.fixture(scope="module")
+def hover():
+    return make_trajectory("hover")
+
+
+def test_geometric_truth_hover_holds_within_a_centimetre(hover):
+    m = _fly(hover, "geometric")
+    assert m["completed"] and not m["crashed"]
+    assert m["tracking_position_rmse_m"] < 0.01
+
+
+def test_mpc_beats_geometric_on_a_fast_circle():
+    circle = make_trajectory("circle", 2)
+    geo, mpc = _fly(circle, "geometric"), _fly(circle, "mpc")
+    assert geo["completed"] and mpc["completed"]
+    assert mpc["tracking_position_rmse_m"] < 0.5 * geo["tracking_position_rmse_m"]
+    assert mpc["tracking_position_rmse_m"] < 0.03
+
+
+def test_ekf_in_the_loop_with_gnss_delay_hovers(hover):
+    m = _fly(hover, "mpc", state="ekf", delay=0.4)
+    assert m["completed"]
+    assert m["tracking_position_rmse_m"] < 0.03
+    assert m["estimation_position_rmse_m"] < 0.025
+    assert m["estimation_roll_rmse_deg"] < 0.5 and m["estimation_pitch_rmse_deg"] < 0.5
+
+
+def test_delay_compensation_is_what_keeps_the_estimate_right():
+    line = make_trajectory("line")
+    good = _fly(line, "geometric", delay=0.4, compensate=True)
+    bad = _fly(line, "geometric", delay=0.4, compensate=False)
+    assert good["estimation_position_rmse_m"] < 0.03
+    assert bad["estimation_position_rmse_m"] > 3.0 * good["estimation_position_rmse_m"]
+
+
+def test_cli_prints_the_design_keys(capsys):
+    assert main(["fly", "--trajectory", "hover", "--controller", "geometric", "--state", "ekf", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert DESIGN_KEYS <= result.keys()
+    assert main(["trajectory", "circle", "--mode", "2", "--json"]) == 0
+    stats = json.loads(capsys.readouterr().out)
+    assert set(stats) == {"avg_velocity_mps", "max_velocity_mps", "max_acceleration_mps2", "max_rate_dps", "duration_s"}
+    assert 0.9 <= stats["max_velocity_mps"] / 13.39 <= 1.1
+
+
+def test_cli_rejects_bad_noise_override_with_a_message(capsys):
+    assert main(["estimate", "--trajectory", "hover", "--noise", "gnss.rate_hz=-3", "--json"]) == 2
+    err = capsys.readouterr().err
+    assert "gnss.rate_hz" in err and "out of range" in err
