@@ -167,24 +167,3 @@ def wrap_angle(a: np.ndarray) -> np.ndarray:
     """Angles wrapped to (-pi, pi]."""
     return -((-np.asarray(a, dtype=float) + np.pi) % (2.0 * np.pi) - np.pi)
 
-
-def from_z_axis_and_yaw(z_b: np.ndarray, yaw: np.ndarray) -> np.ndarray:
-    """Attitude whose body z axis is ``z_b`` (..., 3) (unit) and whose ZYX yaw is ``yaw`` (...).
-
-    ZYX yaw puts body x in the vertical plane of the heading, i.e. x_b ⟂ y_c with
-    y_c = [-sin ψ, cos ψ, 0], so x_b = y_c × z_b. That is well-conditioned through ±90°
-    pitch (which the race track reaches) and degenerates only at a ±90° roll knife edge,
-    where body x is taken from the heading vector projected orthogonally to z_b instead.
-    """
-    z_b = np.asarray(z_b, dtype=float)
-    yaw = np.asarray(yaw, dtype=float)
-    c, s = np.cos(yaw), np.sin(yaw)
-    zero = np.zeros_like(c)
-    y_c = np.stack([-s, c, zero], axis=-1)
-    x_c = np.stack([c, s, zero], axis=-1)
-    x_b = np.cross(y_c, z_b)
-    n = np.linalg.norm(x_b, axis=-1, keepdims=True)
-    x_proj = x_c - np.sum(x_c * z_b, axis=-1, keepdims=True) * z_b
-    x_b = np.where(n > 1e-6, x_b / np.maximum(n, 1e-12), x_proj / np.maximum(np.linalg.norm(x_proj, axis=-1, keepdims=True), 1e-12))
-    y_b = np.cross(z_b, x_b)
-    return from_matrix(np.stack([x_b, y_b, z_b], axis=-1))

@@ -33,6 +33,20 @@ class GeometricConfig:
     drag_compensation: bool = True
 
 
+def _shortest_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Quaternion of the smallest rotation taking unit vector ``a`` onto unit vector ``b``, (3,)."""
+    axis = np.cross(a, b)
+    s = np.linalg.norm(axis)
+    angle = np.arctan2(s, float(a @ b))
+    if s < 1e-9:
+        # Parallel: nothing to do; antiparallel: any perpendicular axis serves.
+        if angle < 1.0:
+            return quat.IDENTITY.copy()
+        perp = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+        return quat.exp(np.pi * perp / np.linalg.norm(perp))
+    return quat.exp(axis / s * angle)
+
+
 class GeometricController:
     """Implements ``offboard.control.Controller``."""
 
@@ -76,8 +90,13 @@ class GeometricController:
         thrust = float(np.clip(a_des @ z_b, c_min, c_max))
 
         norm = np.linalg.norm(a_des)
-        z_d = a_des / norm if norm > 1e-6 else np.array([0.0, 0.0, 1.0])
-        q_d = quat.from_z_axis_and_yaw(z_d, ref.yaw[0])
+        q_ref = ref.q[0]
+        z_ref = quat.rotate(q_ref, np.array([0.0, 0.0, 1.0]))
+        z_d = a_des / norm if norm > 1e-6 else z_ref
+        # Tilt the reference attitude by the smallest rotation taking its thrust axis onto the
+        # desired one: heading stays the reference's own, in whatever chart it was built,
+        # and nothing degenerates when the reference flies inverted (the race's Split-S).
+        q_d = quat.multiply(_shortest_rotation(z_ref, z_d), q_ref)
         q_e = quat.multiply(quat.conjugate(state.q), q_d)
         e_att = 2.0 * np.sign(q_e[0] if q_e[0] != 0 else 1.0) * q_e[1:]
         # Reference rates live in the reference body frame; express them in ours.

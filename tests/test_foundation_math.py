@@ -44,13 +44,6 @@ def test_euler_roundtrip_away_from_gimbal_lock():
     np.testing.assert_allclose(quat.to_euler(quat.from_euler(e)), e, atol=1e-9)
 
 
-def test_attitude_from_z_axis_and_yaw_at_90_deg_pitch():
-    e = np.array([[0.0, np.pi / 2 - 1e-4, 0.7], [0.0, -np.pi / 2 + 1e-4, -2.0], [0.4, 1.2, 3.0]])
-    q = quat.from_euler(e)
-    z = quat.to_matrix(q)[:, :, 2]
-    np.testing.assert_allclose(quat.angle_between(q, quat.from_z_axis_and_yaw(z, e[:, 2])), 0.0, atol=1e-9)
-
-
 def test_wgs84_roundtrip_and_known_point():
     lla = np.stack([np.radians(rng.uniform(-89, 89, 50)), np.radians(rng.uniform(-180, 180, 50)), rng.uniform(-100, 9000, 50)], -1)
     np.testing.assert_allclose(ecef_to_geodetic(geodetic_to_ecef(lla)), lla, atol=1e-9)

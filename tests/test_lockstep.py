@@ -79,3 +79,11 @@ def test_cli_rejects_bad_noise_override_with_a_message(capsys):
     assert main(["estimate", "--trajectory", "hover", "--noise", "gnss.rate_hz=-3", "--json"]) == 2
     err = capsys.readouterr().err
     assert "gnss.rate_hz" in err and "out of range" in err
+
+
+@pytest.mark.parametrize("mode", [2, 3])
+def test_geometric_baseline_flies_the_race_through_its_split_s(mode):
+    # The Split-S flies inverted: a controller working in a yaw chart would flip there.
+    m = _fly(make_trajectory("race", mode), "geometric")
+    assert m["completed"] and not m["crashed"]
+    assert m["tracking_position_rmse_m"] < 0.10
