@@ -17,6 +17,8 @@ def _experiment_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--delay", type=float, default=0.0, help="GNSS latency in seconds (compensated unless --no-compensation)")
     p.add_argument("--no-compensation", action="store_true", help="tell the estimator the GNSS has no latency")
     p.add_argument("--noise", action="append", default=[], metavar="KEY=VALUE", help="sensor override, e.g. gnss.sigma=0.05")
+    p.add_argument("--world", action="append", default=[], metavar="KEY=VALUE",
+                   help="simulated airframe differs from the configured one (model error), e.g. mass=0.935")
     p.add_argument("--preset", default=None, help="estimator noise preset (see estimator.presets)")
     p.add_argument("--config", action="append", default=[], type=Path, help="extra TOML merged over the defaults")
     p.add_argument("--fault", action="append", default=[], metavar="KIND@T[:DURATION]")

@@ -34,10 +34,14 @@ class ExperimentSettings:
     mpc: MpcConfig = field(default_factory=MpcConfig)
 
 
-def load_settings(extra: list[Path] = (), sim_overrides: list[str] = (), overrides: list[str] = ()) -> ExperimentSettings:
+def load_settings(
+    extra: list[Path] = (), sim_overrides: list[str] = (), overrides: list[str] = (), world_overrides: list[str] = ()
+) -> ExperimentSettings:
     """Defaults from ``config/`` merged with ``extra`` files, then ``--noise`` overrides
     (keys relative to ``[sim]``) and general overrides (dotted from the top).
 
+    The simulator flies the configured airframe, changed by ``world_overrides`` (keys of
+    ``[vehicle]``) only on the simulated side: that is how model error is injected.
     Each file is validated on its own first, so an error names the file it is in.
     """
     table: dict = {}
@@ -50,8 +54,8 @@ def load_settings(extra: list[Path] = (), sim_overrides: list[str] = (), overrid
         build(ExperimentSettings, table, "--noise")
     table = apply_overrides(table, overrides)
     settings = build(ExperimentSettings, table, "configuration")
-    # One source of truth for the airframe: the simulator flies the configured vehicle.
-    return dataclasses.replace(settings, sim=dataclasses.replace(settings.sim, vehicle=settings.vehicle))
+    world = build(VehicleParams, apply_overrides(table.get("vehicle", {}), world_overrides), "--world")
+    return dataclasses.replace(settings, sim=dataclasses.replace(settings.sim, vehicle=world))
 
 
 def load_trajectory(name: str, mode: int = 1):
@@ -76,7 +80,7 @@ def export_trajectory(traj, path: Path, dt: float) -> None:
 
 
 def _settings_for(args) -> ExperimentSettings:
-    settings = load_settings(args.config, args.noise)
+    settings = load_settings(args.config, args.noise, world_overrides=args.world)
     sim = dataclasses.replace(settings.sim, gnss=dataclasses.replace(settings.sim.gnss, latency=args.delay))
     est = settings.estimator
     if args.preset:
