@@ -9,7 +9,7 @@ $(BIN)/companion: pyproject.toml
 	$(BIN)/pip install -q -e '.[test]'
 	touch $@
 
-.PHONY: install demo test bench targets
+.PHONY: install demo test bench
 install: $(BIN)/companion
 
 demo: install

@@ -18,6 +18,19 @@ def _pyplot():
     return plt
 
 
+def _stacked(plt, tau: np.ndarray, ylabels: tuple[str, ...], curves: list[tuple[np.ndarray, str, str]]):
+    """One row per label; each (N, 3) curve contributes its column i to row i (i < 3)."""
+    fig, axes = plt.subplots(len(ylabels), 1, figsize=(9, 2.7 * len(ylabels)), sharex=True)
+    for i, label in enumerate(ylabels):
+        if i < 3:
+            for data, style, name in curves:
+                axes[i].plot(tau, data[:, i], style, lw=1, label=name)
+        axes[i].set_ylabel(label)
+    axes[0].legend(loc="upper right")
+    axes[-1].set_xlabel("trajectory time (s)")
+    return fig, axes
+
+
 def write_plots(log, trajectory: Trajectory, out_dir: Path, estimation: bool = True, tracking: bool = True) -> list[Path]:
     """Write the figures for ``log`` (a ``sitl.lockstep.FlightLog``) into ``out_dir``."""
     plt = _pyplot()
@@ -49,18 +62,14 @@ def write_plots(log, trajectory: Trajectory, out_dir: Path, estimation: bool = T
     gnss = log.measurements.get("gnss", []) if log.measurements else []
     if estimation and log.est_p is not None:
         est_p, est_q = log.est_p[inside], log.est_q[inside]
-        fig, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
-        for i, name in enumerate("xyz"):
-            axes[i].plot(tau, truth_p[:, i], "k-", lw=1, label="truth")
-            axes[i].plot(tau, est_p[:, i], "b--", lw=1, label="estimate")
-            if gnss:
-                tg = np.array([m.t for m in gnss]) - (log.t[0] - log.tau[0])
-                pg = np.array([m.position for m in gnss])
-                keep = (tg >= 0) & (tg <= trajectory.duration)
+        fig, axes = _stacked(plt, tau, ("x (m)", "y (m)", "z (m)"), [(truth_p, "k-", "truth"), (est_p, "b--", "estimate")])
+        if gnss:
+            tg = np.array([m.t for m in gnss]) - (log.t[0] - log.tau[0])
+            pg = np.array([m.position for m in gnss])
+            keep = (tg >= 0) & (tg <= trajectory.duration)
+            for i in range(3):
                 axes[i].plot(tg[keep], pg[keep, i], "g.", ms=3, label="GNSS")
-            axes[i].set_ylabel(f"{name} (m)")
-        axes[0].legend(loc="upper right")
-        axes[-1].set_xlabel("trajectory time (s)")
+            axes[0].legend(loc="upper right")
         save(fig, "estimation_position.png")
 
         err = est_p - truth_p
@@ -76,35 +85,15 @@ def write_plots(log, trajectory: Trajectory, out_dir: Path, estimation: bool = T
         axes[1].set_xlabel("trajectory time (s)")
         save(fig, "estimation_error.png")
 
-        fig, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
-        est_e = np.degrees(quat.to_euler(est_q))
-        for i, name in enumerate(("roll", "pitch", "yaw")):
-            axes[i].plot(tau, truth_e[:, i], "k-", lw=1, label="truth")
-            axes[i].plot(tau, est_e[:, i], "b--", lw=1, label="estimate")
-            axes[i].set_ylabel(f"{name} (°)")
-        axes[0].legend(loc="upper right")
-        axes[-1].set_xlabel("trajectory time (s)")
-        save(fig, "estimation_attitude.png")
+        curves = [(truth_e, "k-", "truth"), (np.degrees(quat.to_euler(est_q)), "b--", "estimate")]
+        save(_stacked(plt, tau, ("roll (°)", "pitch (°)", "yaw (°)"), curves)[0], "estimation_attitude.png")
 
     if tracking:
-        fig, axes = plt.subplots(4, 1, figsize=(9, 9), sharex=True)
-        for i, name in enumerate("xyz"):
-            axes[i].plot(tau, ref.p[:, i], "r-", lw=1, label="reference")
-            axes[i].plot(tau, truth_p[:, i], "k--", lw=1, label="vehicle")
-            axes[i].set_ylabel(f"{name} (m)")
+        fig, axes = _stacked(plt, tau, ("x (m)", "y (m)", "z (m)", "tracking error (cm)"),
+                             [(ref.p, "r-", "reference"), (truth_p, "k--", "vehicle")])
         axes[3].plot(tau, np.linalg.norm(truth_p - ref.p, axis=1) * 100.0, "b-", lw=1)
-        axes[3].set_ylabel("tracking error (cm)")
-        axes[0].legend(loc="upper right")
-        axes[-1].set_xlabel("trajectory time (s)")
         save(fig, "tracking_position.png")
 
-        ref_e = np.degrees(quat.to_euler(ref.q))
-        fig, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
-        for i, name in enumerate(("roll", "pitch", "yaw")):
-            axes[i].plot(tau, ref_e[:, i], "r-", lw=1, label="reference")
-            axes[i].plot(tau, truth_e[:, i], "k--", lw=1, label="vehicle")
-            axes[i].set_ylabel(f"{name} (°)")
-        axes[0].legend(loc="upper right")
-        axes[-1].set_xlabel("trajectory time (s)")
-        save(fig, "tracking_attitude.png")
+        curves = [(np.degrees(quat.to_euler(ref.q)), "r-", "reference"), (truth_e, "k--", "vehicle")]
+        save(_stacked(plt, tau, ("roll (°)", "pitch (°)", "yaw (°)"), curves)[0], "tracking_attitude.png")
     return written

@@ -87,3 +87,10 @@ def test_geometric_baseline_flies_the_race_through_its_split_s(mode):
     m = _fly(make_trajectory("race", mode), "geometric")
     assert m["completed"] and not m["crashed"]
     assert m["tracking_position_rmse_m"] < 0.10
+
+
+def test_plot_option_writes_the_figures(tmp_path, capsys):
+    assert main(["estimate", "--trajectory", "hover", "--plot", str(tmp_path), "--json"]) == 0
+    names = {p.name for p in tmp_path.glob("*.png")}
+    assert {"trajectory_3d.png", "estimation_position.png", "estimation_error.png", "estimation_attitude.png"} <= names
+    assert all(p.stat().st_size > 10_000 for p in tmp_path.glob("*.png"))
