@@ -132,7 +132,7 @@ class Estimator:
         """Fuse a magnetometer heading; returns the outcome."""
         with self._lock:
             if not self._filter.started:
-                self._aligner.add_mag(np.asarray(sample.field, dtype=float))
+                self._aligner.add_mag(float(sample.t), np.asarray(sample.field, dtype=float))
                 return "aligning"
             if not self.config.use_mag:
                 return "disabled"
