@@ -28,7 +28,8 @@ per 400 Hz sample (0.0175 · √0.0025 = 8.7e-4 rad/s/√Hz), accelerometer 0.1 
 (5e-3 m/s²/√Hz), RTK σ from the receiver (1 cm) with a 5 mm floor, FC attitude 0.5° widened
 1.5x for its correlation with our own gyro (and fused at most every 40 ms by the facade:
 the information of ≈ 11 independent samples per second), magnetometer 0.05 of the unit
-field, small bias walks and no artificial process noise.
+field, the bias random walks of the IMU specification (1e-4 rad/s/√s, 1e-3 m/s²/√s) and no
+artificial process noise.
 """
 from __future__ import annotations
 
