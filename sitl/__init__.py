@@ -3,6 +3,7 @@ from .fc import FcConfig, FcMode, FlightController
 from .sensors import (
     AttitudeConfig, AttitudeSensor, GnssConfig, GnssSensor, ImuConfig, ImuSensor, MagConfig, MagSensor,
 )
+from .scenarios import calibration_dance, heading_errors
 from .vehicle import SimConfig, SimVehicle, TruthState, hover_throttle, lockstep_speed
 from .world import GroundConfig, World
 
@@ -10,6 +11,7 @@ __all__ = [
     "FcConfig", "FcMode", "FlightController",
     "AttitudeConfig", "AttitudeSensor", "GnssConfig", "GnssSensor", "ImuConfig", "ImuSensor",
     "MagConfig", "MagSensor",
+    "calibration_dance", "heading_errors",
     "SimConfig", "SimVehicle", "TruthState", "hover_throttle", "lockstep_speed",
     "GroundConfig", "World",
 ]
