@@ -46,6 +46,16 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("estimate", help="open-loop estimation experiment (thesis 5.4)")
     _experiment_args(p)
 
+    p = sub.add_parser("calibrate-mag", help="magnetometer hard/soft-iron calibration (TOML for --config)")
+    p.add_argument("--simulate", action="store_true", help="fit a simulated calibration dance (the only input so far)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--duration", type=float, default=120.0, help="length of the dance (s)")
+    p.add_argument("--min-coverage", type=float, default=0.8, help="share of directions the dance must visit")
+    p.add_argument("--noise", action="append", default=[], metavar="KEY=VALUE", help="sensor override, e.g. mag.hard_iron=[0.3,0,0]")
+    p.add_argument("--config", action="append", default=[], type=Path, help="extra TOML merged over the defaults")
+    p.add_argument("--out", type=Path, default=None, metavar="FILE", help="write the [estimator.mag_calibration] TOML here")
+    p.add_argument("--json", action="store_true")
+
     p = sub.add_parser("bench", help="estimator, lockstep and MPC timing")
     p.add_argument("--seconds", type=float, default=20.0)
     p.add_argument("--json", action="store_true")
@@ -88,6 +98,19 @@ def main(argv: list[str] | None = None) -> int:
             result = experiments.run_estimate(args)
             title = f"{args.trajectory} mode {args.mode}, delay {args.delay} s"
             _print_result(result, args, title, ["estimation"])
+        elif args.command == "calibrate-mag":
+            result, toml = experiments.run_calibrate_mag(args)
+            if args.out is not None:
+                args.out.write_text(toml)
+            if args.json:
+                print(to_json(result))
+            else:
+                print(toml, end="")
+                for k in ("mag_samples", "mag_residual_rms", "mag_coverage", "mag_heading_rmse_deg_uncalibrated",
+                          "mag_heading_rmse_deg_calibrated"):
+                    print(f"# {k:36s}{result[k]:.4g}")
+                if args.out is not None:
+                    print(f"# written {args.out}")
         elif args.command == "bench":
             result = experiments.run_bench(args.seconds)
             if args.json:

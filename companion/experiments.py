@@ -1,4 +1,4 @@
-"""The experiment commands (``fly``, ``estimate``, ``bench``, ``trajectory``): settings from
+"""The experiment commands (``fly``, ``estimate``, ``bench``, ``trajectory``, ``calibrate-mag``): settings from
 TOML, the pieces built from them, a lockstep run, its metrics."""
 from __future__ import annotations
 
@@ -7,13 +7,15 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from estimator import AttitudeSample, Estimator, EstimatorConfig, GnssFix, MagSample
+import numpy as np
+
+from estimator import AttitudeSample, Estimator, EstimatorConfig, GnssFix, MagCalibration, MagSample, fit_ellipsoid
 from offboard import GeometricConfig, GeometricController, MpcConfig, MpcController, VehicleParams
 
 from offboard.library import make_trajectory
 from offboard.stats import trajectory_statistics
 from offboard.thrust_model import ThrustModel
-from sitl import SimConfig, lockstep_speed
+from sitl import SimConfig, calibration_dance, heading_errors, lockstep_speed
 from sitl.lockstep import LockstepConfig, flight_metrics, fly
 
 from .config import CONFIG_DIR, ConfigError, apply_overrides, build, load_toml, merge
@@ -142,6 +144,38 @@ def run_estimate(args) -> dict:
     out.update({"completed": m["completed"], "crashed": m["crashed"], "wall_s": m["wall_s"]})
     out["estimator_health"] = log.estimator_health
     return out
+
+
+def run_calibrate_mag(args) -> tuple[dict, str]:
+    """Simulated calibration dance with the ``[sim.mag]`` distortion (``--noise``/``--config``),
+    the ellipsoid fit, its quality; returns the JSON result and the TOML table to store.
+    ``mag_heading_rmse_deg_*``: heading error of the noise-free distorted sensor through a
+    level turn, raw and calibrated."""
+    if not args.simulate:
+        raise ValueError("calibrate-mag: no recording format exists yet; use --simulate")
+    t0 = time.perf_counter()
+    mag = load_settings(args.config, args.noise).sim.mag
+    samples = calibration_dance(mag, seed=args.seed, duration_s=args.duration)
+    cal = fit_ellipsoid(np.array([s.field for s in samples]), min_coverage=args.min_coverage)
+    rms_deg = lambda c: float(np.degrees(np.sqrt(np.mean(heading_errors(mag, c) ** 2))))
+    result = {
+        "mag_offset": cal.offset.tolist(), "mag_matrix": cal.matrix.tolist(), "mag_samples": len(samples),
+        "mag_residual_rms": cal.residual_rms, "mag_coverage": cal.coverage,
+        "mag_heading_rmse_deg_uncalibrated": rms_deg(MagCalibration()),
+        "mag_heading_rmse_deg_calibrated": rms_deg(cal),
+        "wall_s": time.perf_counter() - t0,
+    }
+    rows = ", ".join(f"[{', '.join(f'{v:.9g}' for v in row)}]" for row in cal.matrix)
+    toml = (
+        "# companion calibrate-mag: hard/soft iron, calibrated = matrix @ (raw - offset)\n"
+        "[estimator.mag_calibration]\n"
+        f"offset = [{', '.join(f'{v:.9g}' for v in cal.offset)}]\n"
+        f"matrix = [{rows}]\n"
+        "fitted = true\n"
+        f"residual_rms = {cal.residual_rms:.6g}\n"
+        f"coverage = {cal.coverage:.6g}\n"
+    )
+    return result, toml
 
 
 def run_bench(seconds: float = 20.0) -> dict:
