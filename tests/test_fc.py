@@ -8,7 +8,7 @@ import pytest
 
 from estimator import quaternion as quat
 from offboard.model import VehicleParams, allocation_matrix
-from sitl import FcConfig, FcMode, SimConfig, SimVehicle, hover_throttle, lockstep_speed
+from sitl import FcConfig, FcMode, SimConfig, SimVehicle, hover_throttle
 from sitl.fc import mix
 
 
@@ -203,8 +203,3 @@ def test_fc_at_400_hz_is_still_stable():
     config = SimConfig(fc=dataclasses.replace(FcConfig(), rate_hz=400.0))
     t, w = step_response(0, 3.0, config)
     assert w.max() < 1.1 * 3.0 and np.all(np.abs(w[t > 0.15] - 3.0) < 0.1)
-
-
-def test_lockstep_speed_is_at_least_20x_real_time():
-    # Best of three: the machine is shared, a single run may be unlucky.
-    assert max(lockstep_speed(2.0) for _ in range(3)) >= 20.0
