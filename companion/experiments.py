@@ -3,6 +3,7 @@ TOML, the pieces built from them, a lockstep run, its metrics."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -12,7 +13,8 @@ import numpy as np
 from estimator import AttitudeSample, Estimator, EstimatorConfig, GnssFix, MagCalibration, MagSample, fit_ellipsoid
 from offboard import GeometricConfig, GeometricController, MpcConfig, MpcController, VehicleParams
 
-from offboard.library import make_trajectory
+from offboard import library
+from offboard.library import LibraryConfig
 from offboard.stats import trajectory_statistics
 from offboard.thrust_model import ThrustModel
 from sitl import SimConfig, calibration_dance, heading_errors, lockstep_speed
@@ -58,6 +60,18 @@ def load_settings(
     settings = build(ExperimentSettings, table, "configuration")
     world = build(VehicleParams, apply_overrides(table.get("vehicle", {}), world_overrides), "--world")
     return dataclasses.replace(settings, sim=dataclasses.replace(settings.sim, vehicle=world))
+
+
+@functools.lru_cache(maxsize=1)
+def library_config() -> LibraryConfig:
+    """The trajectory library (track waypoints, mode limits) from ``config/trajectories.toml``."""
+    path = CONFIG_DIR / "trajectories.toml"
+    return build(LibraryConfig, load_toml(path), str(path))
+
+
+def make_trajectory(name: str, mode: int = 1, **overrides):
+    """A named trajectory of the configured library (see ``offboard.library.make_trajectory``)."""
+    return library.make_trajectory(name, mode, library_config(), **overrides)
 
 
 def load_trajectory(name: str, mode: int = 1):
@@ -186,6 +200,6 @@ def run_bench(seconds: float = 20.0) -> dict:
     out.update(ekf_benchmark(seconds=seconds, delay=0.4))
     out["lockstep_realtime_factor"] = lockstep_speed(seconds=min(seconds, 10.0))
     t0 = time.perf_counter()
-    out.update(mpc_benchmark())
+    out.update(mpc_benchmark(make_trajectory("race", 3)))
     out["mpc_bench_wall_s"] = time.perf_counter() - t0
     return out

@@ -1,4 +1,5 @@
-"""The named trajectories of thesis §5.5.1, configured by ``config/trajectories.toml``.
+"""The named trajectories of thesis §5.5.1, configured by ``LibraryConfig`` (the shipped
+track is ``config/trajectories.toml``, which ``companion`` loads and validates).
 
 ``hover``: a fixed point. ``line``: rest-to-rest minimum-snap between two points.
 ``race`` (Trajectory 1, modes 1-3): the UZH Split-S track, minimum-snap through its gates
@@ -8,18 +9,14 @@ smooth speed ramp up from hover and back down.
 from __future__ import annotations
 
 import dataclasses
-import tomllib
-import typing
 from dataclasses import dataclass, field
 from functools import lru_cache
-from pathlib import Path
 
 import numpy as np
 
 from .polynomial import TimeAllocation, plan_min_snap
 from .trajectory import FlatOutputs, Trajectory
 
-CONFIG_PATH = Path(__file__).resolve().parents[1] / "config" / "trajectories.toml"
 TRAJECTORY_NAMES = ("hover", "line", "race", "circle")
 
 Vec3 = tuple[float, float, float]
@@ -56,6 +53,8 @@ class RaceConfig:
     heading_blend_speed: float = field(default=1.0, metadata={"range": (0.01, 20.0), "unit": "m/s"})
     # Altitude floor of the planned path (m): the gates are near the ground.
     z_min: float | None = field(default=0.5, metadata={"range": (-1e4, 1e4), "unit": "m"})
+    # Collective-thrust ceiling of the plan (m/s², mass-normalised), None: unbounded.
+    thrust_max: float | None = field(default=None, metadata={"range": (9.9, 200.0), "unit": "m/s^2"})
     modes: tuple[RaceMode, ...] = (RaceMode(),)
 
 
@@ -79,41 +78,6 @@ class LibraryConfig:
     line: LineConfig = LineConfig()
     race: RaceConfig = RaceConfig()
     circle: CircleConfig = CircleConfig()
-
-
-def _build(tp: typing.Any, value: typing.Any, where: str, meta: typing.Mapping | None = None) -> typing.Any:
-    """Strictly convert TOML data to ``tp`` (dataclass, tuple, float, int): unknown keys,
-    wrong types and out-of-range numbers raise ValueError naming ``where``."""
-    if dataclasses.is_dataclass(tp):
-        if not isinstance(value, dict):
-            raise ValueError(f"{where}: expected a table")
-        fields = {f.name: f for f in dataclasses.fields(tp)}
-        hints = typing.get_type_hints(tp)
-        for key in value:
-            if key not in fields:
-                raise ValueError(f"{where}.{key}: unknown key (accepted: {', '.join(fields)})")
-        return tp(**{k: _build(hints[k], v, f"{where}.{k}", fields[k].metadata) for k, v in value.items()})
-    if typing.get_origin(tp) is tuple:
-        args = typing.get_args(tp)
-        if not isinstance(value, list) or (args[-1] is not Ellipsis and len(value) != len(args)):
-            raise ValueError(f"{where}: expected an array of {'any length' if args[-1] is Ellipsis else len(args)}")
-        elems = [args[0]] * len(value) if args[-1] is Ellipsis else list(args)
-        return tuple(_build(e, v, f"{where}[{i}]", meta) for i, (e, v) in enumerate(zip(elems, value)))
-    if tp in (float, int):
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or (tp is int and not isinstance(value, int)):
-            raise ValueError(f"{where}: expected {tp.__name__}, got {type(value).__name__}")
-        lo, hi = (meta or {}).get("range", (-np.inf, np.inf))
-        if not lo <= value <= hi:
-            raise ValueError(f"{where}: {value} out of range [{lo}, {hi}]")
-        return tp(value)
-    raise TypeError(f"{where}: unsupported field type {tp}")
-
-
-@lru_cache(maxsize=8)
-def load_library_config(path: str | Path = CONFIG_PATH) -> LibraryConfig:
-    """The trajectory library's configuration from a TOML file (defaults for absent tables)."""
-    with Path(path).open("rb") as f:
-        return _build(LibraryConfig, tomllib.load(f), str(path))
 
 
 class HoverTrajectory(Trajectory):
@@ -203,7 +167,7 @@ def _plan_race(race: RaceConfig, mode: RaceMode) -> Trajectory:
     waypoints = np.array([race.start, *race.gates, race.end])
     alloc = TimeAllocation(
         v_max=mode.v_max, a_max=mode.a_max, thrust_min=mode.thrust_min, heading_blend_speed=race.heading_blend_speed,
-        z_min=race.z_min,
+        z_min=race.z_min, thrust_max=race.thrust_max,
     )
     return plan_min_snap(waypoints, alloc, yaw=None, name="race")
 
@@ -227,7 +191,7 @@ def make_trajectory(name: str, mode: int = 1, config: LibraryConfig | None = Non
     ``make_trajectory("circle", 2, radius=4.0)``, ``make_trajectory("race", 1, v_max=8.0)``).
     Every trajectory starts and ends at rest.
     """
-    cfg = config or load_library_config()
+    cfg = config or LibraryConfig()
     if name.endswith(".csv"):
         from .csvtraj import load_csv
 
@@ -238,6 +202,8 @@ def make_trajectory(name: str, mode: int = 1, config: LibraryConfig | None = Non
         c, modes = _with_overrides(cfg.line, overrides), (None,)
     elif name == "race":
         c = _with_overrides(cfg.race, overrides)
+        if not c.gates:
+            raise ValueError("race: no gates configured; pass the LibraryConfig of config/trajectories.toml")
         modes = c.modes
     elif name == "circle":
         c = _with_overrides(cfg.circle, overrides)

@@ -395,25 +395,20 @@ def _model_loop(controller: MpcController, trajectory: Trajectory, seconds: floa
 
 
 def mpc_benchmark(
+    trajectory: Trajectory,
     seconds: float | None = None,
-    trajectory: Trajectory | None = None,
     params: VehicleParams = VehicleParams(),
     config: MpcConfig = MpcConfig(),
     period: float = 0.01,
 ) -> dict[str, float]:
     """Solve-time benchmark of the configured MPC and of IPOPT on the same problem.
 
-    Each controller flies the race lap (``offboard.library`` race mode 3 unless a trajectory
-    is given) on the MPC's own model for ``seconds`` (default: the whole lap) at the control
+    Each controller flies ``trajectory`` (``companion bench``: race mode 3) on the MPC's own model for ``seconds`` (default: the whole lap) at the control
     rate, so every solve is warm-started as in flight. Returns ``mpc_solve_ms_{median,p99,
     max}``, ``ipopt_solve_ms_{median,p99,max}`` (whole ``update`` calls, ms), the failure
     counts ``mpc_failures``/``ipopt_failures`` and the model-loop tracking error
     ``{mpc,ipopt}_model_loop_position3d_rmse_m`` (a sanity check, not the flight result).
     """
-    if trajectory is None:
-        from .library import make_trajectory
-
-        trajectory = make_trajectory("race", 3)
     seconds = trajectory.duration if seconds is None else seconds
     out: dict[str, float] = {}
     for prefix, cfg in (("mpc", config), ("ipopt", replace(config, solver="ipopt"))):

@@ -135,6 +135,9 @@ class TimeAllocation:
     gain: float = field(default=0.7, metadata={"range": (0.05, 1.0)})
     samples_per_segment: int = field(default=128, metadata={"range": (8, 4096)})
     heading_blend_speed: float = field(default=1.0, metadata={"range": (0.01, 20.0), "unit": "m/s"})
+    # Ceiling on the mass-normalised collective thrust: what the vehicle can produce, less
+    # the margin its controller needs for feedback and model error. None: unbounded.
+    thrust_max: float | None = field(default=None, metadata={"range": (9.9, 200.0), "unit": "m/s^2"})
     # Largest downward acceleration (m/s²). Below -g the thrust axis must point under the
     # horizon (the vehicle flies inverted), where any yaw-parametrised attitude has its
     # singular direction and the body rates spike; None: unbounded.
@@ -191,18 +194,21 @@ def _build(w: np.ndarray, T: np.ndarray, yaw: float | None, alloc: TimeAllocatio
     return PolynomialTrajectory(spline, float(yaw), name)
 
 
-def _thrust_floor_ratio(a: np.ndarray, c: np.ndarray, c_min: float, gravity: float) -> np.ndarray:
-    """Time-scale factor k >= 1 that lifts each sample's thrust to ``c_min``, (N,); 0 where
-    it is already above.
+def _thrust_bound_ratio(a: np.ndarray, c: np.ndarray, bound: float, gravity: float, floor: bool) -> np.ndarray:
+    """Time-scale factor k >= 1 that brings each sample's thrust c = |a + g e_z| back to
+    ``bound`` from below (``floor``) or above (ceiling), (N,); 0 where it is within.
 
-    Slowing down by k maps a -> x a with x = 1/k², and |x a + g e_z|² = c_min² is a quadratic
-    in x; below the floor its smaller root lies in (0, 1) (c(0) = g > c_min).
+    Slowing down by k maps a -> x a with x = 1/k², and |x a + g e_z|² = bound² is a quadratic
+    in x. Since c(0) = g lies inside the bounds, the crossing in (0, 1) is its smaller root
+    for a floor and its larger root for a ceiling.
     """
     a2 = np.sum(a * a, axis=-1)
     az = a[:, 2]
-    disc = np.maximum((gravity * az) ** 2 - a2 * (gravity**2 - c_min**2), 0.0)
-    x = (-gravity * az - np.sqrt(disc)) / np.where(a2 > 0.0, a2, 1.0)
-    return np.where(c < c_min, 1.0 / np.sqrt(np.clip(x, 1e-6, 1.0)), 0.0)
+    disc = np.maximum((gravity * az) ** 2 - a2 * (gravity**2 - bound**2), 0.0)
+    root = -np.sqrt(disc) if floor else np.sqrt(disc)
+    x = (-gravity * az + root) / np.where(a2 > 0.0, a2, 1.0)
+    violated = c < bound if floor else c > bound
+    return np.where(violated, 1.0 / np.sqrt(np.clip(x, 1e-6, 1.0)), 0.0)
 
 
 def _violation_ratios(spline: PiecewisePolynomial, alloc: TimeAllocation, gravity: float) -> np.ndarray:
@@ -217,8 +223,10 @@ def _violation_ratios(spline: PiecewisePolynomial, alloc: TimeAllocation, gravit
     ratios = [
         np.linalg.norm(v, axis=-1) / alloc.v_max,
         np.sqrt(np.linalg.norm(a, axis=-1) / alloc.a_max),
-        _thrust_floor_ratio(a, c, alloc.thrust_min, gravity),
+        _thrust_bound_ratio(a, c, alloc.thrust_min, gravity, floor=True),
     ]
+    if alloc.thrust_max is not None:
+        ratios.append(_thrust_bound_ratio(a, c, alloc.thrust_max, gravity, floor=False))
     if alloc.a_down_max is not None:
         ratios.append(np.sqrt(np.maximum(-a[:, 2], 0.0) / alloc.a_down_max))
     return np.maximum.reduce(ratios).reshape(t.shape).max(axis=-1)

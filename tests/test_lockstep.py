@@ -8,7 +8,7 @@ from companion.cli import main
 from companion.experiments import load_settings
 from estimator import AttitudeSample, Estimator, GnssFix, MagSample
 from offboard import GeometricController, MpcController
-from offboard.library import make_trajectory
+from companion.experiments import make_trajectory
 from sitl.lockstep import LockstepConfig, flight_metrics, fly
 
 DESIGN_KEYS = {

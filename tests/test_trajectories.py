@@ -14,15 +14,16 @@ from offboard import (
     TimeAllocation,
     export_csv,
     load_csv,
-    make_trajectory,
     plan_min_snap,
     reference_from_flat,
     trajectory_statistics,
     twist_yaw,
 )
 from offboard.csvtraj import read_columns
+from companion.experiments import make_trajectory
 
-DATA = Path("/work/shared/data/trajectories")
+# Real trajectories live beside the project, never inside it (../shared/data).
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "trajectories"
 AOS = DATA / "aos_traj.csv"
 E_Z = np.array([0.0, 0.0, 1.0])
 
@@ -149,9 +150,9 @@ def test_trajectories_start_and_end_at_rest(name, mode):
 
 def test_race_passes_its_waypoints_and_line_its_ends():
     race = make_trajectory("race", 1)
-    from offboard.library import load_library_config
+    from companion.experiments import library_config
 
-    cfg = load_library_config().race
+    cfg = library_config().race
     wp = np.array([cfg.start, *cfg.gates, cfg.end])
     # Every gate is passed (the planner may add waypoints of its own to stay above ground).
     knots = race.sample(race.waypoint_times).p
@@ -256,3 +257,12 @@ def test_reads_the_real_time_optimal_split_s_trajectory():
     assert np.median(err) < 1.0
     # Glitches do not reach the yaw rate.
     assert np.degrees(np.abs(traj.flat(traj.times(0.001)).yaw_rate)).max() < 1500.0
+
+
+def test_race_plan_stays_within_the_thrust_ceiling():
+    from companion.experiments import library_config
+
+    ceiling = library_config().race.thrust_max
+    for mode in (2, 3):
+        ref = make_trajectory("race", mode).sample(np.arange(0.0, 25.0, 0.002))
+        assert ref.thrust.max() <= ceiling + 1e-6
