@@ -5,7 +5,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from . import experiments
+from . import experiments, sweep
 from .config import ConfigError
 from .report import error_table, stats_table, to_json
 
@@ -55,6 +55,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", action="append", default=[], type=Path, help="extra TOML merged over the defaults")
     p.add_argument("--out", type=Path, default=None, metavar="FILE", help="write the [estimator.mag_calibration] TOML here")
     p.add_argument("--json", action="store_true")
+
+    p = sub.add_parser("sweep", help="maximum noise levels, race mode 3 closed loop (thesis 5.6)")
+    p.add_argument("--scenario", type=int, choices=(1, 2, 3), required=True,
+                   help="1 angular rate (attitude at 20°), 2 position, 3 acceleration + angular rate")
+    p.add_argument("--trajectory", default="race", help="hover, line, race, circle or a CSV file (rpg format)")
+    p.add_argument("--mode", type=int, default=3)
+    p.add_argument("--delay", type=float, default=0.4, help="GNSS latency in seconds (compensated)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--steps", type=int, default=2, help="refinement rounds after the ladder")
+    p.add_argument("--jobs", type=int, default=None, help="parallel flights (default: all cores)")
+    p.add_argument("--preset", default=None, help="estimator noise preset (see estimator.presets)")
+    p.add_argument("--noise", action="append", default=[], metavar="KEY=VALUE", help="sensor override for every case")
+    p.add_argument("--config", action="append", default=[], type=Path, help="extra TOML merged over the defaults")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
 
     p = sub.add_parser("bench", help="estimator, lockstep and MPC timing")
     p.add_argument("--seconds", type=float, default=20.0)
@@ -111,6 +125,9 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"# {k:36s}{result[k]:.4g}")
                 if args.out is not None:
                     print(f"# written {args.out}")
+        elif args.command == "sweep":
+            summary, plan = sweep.run_sweep(args.scenario, sweep.FlightSpec.from_args(args), args.steps, args.jobs)
+            print(to_json(summary) if args.json else sweep.sweep_table(summary, plan))
         elif args.command == "bench":
             result = experiments.run_bench(args.seconds)
             if args.json:
