@@ -93,3 +93,8 @@ class NavState:
     gyro_bias: np.ndarray = field(default_factory=lambda: np.zeros(3))
     accel_bias: np.ndarray = field(default_factory=lambda: np.zeros(3))
     covariance: np.ndarray | None = None
+
+    @property
+    def heading_sigma(self) -> float:
+        """1-σ of the heading (rad): the world-z attitude error; inf without a covariance."""
+        return float(np.sqrt(self.covariance[5, 5])) if self.covariance is not None else float("inf")

@@ -4,7 +4,12 @@ simulated time. Deterministic for a seed; nothing sleeps.
 The vehicle is handed over hovering at the trajectory's first point: during a pre-roll
 the controller flies on the true state while the estimator aligns and converges, then the
 trajectory starts (trajectory time 0) and, with ``state_source="ekf"``, the controller
-switches to the estimate. Metrics cover the trajectory itself, ``[0, duration]``.
+switches to the estimate. Like an operator (and the service's "ready" state), the start
+waits after the minimum pre-roll until the estimator's heading is known to
+``ready_heading_sigma_deg``: in hover only the magnetometer (≈ 6° per sample at 63°
+inclination) tells the heading, a lap started on a 3° heading error pays for it in the
+first metres, and with the gyro-bias uncertainty the filter needs ~10 s of hover to
+reach 2° (a vehicle's estimator has been running far longer when it takes off). Metrics cover the trajectory itself, ``[0, duration]``.
 
 A measurement's ``t`` is re-stamped as a link would: arrival time minus the latency the
 estimator is configured with. With the configured latency equal to the sensor's, that is
@@ -56,6 +61,9 @@ class FlightLog:
 class LockstepConfig:
     control_rate_hz: float = field(default=100.0, metadata={"range": (10.0, 1000.0), "unit": "Hz"})
     preroll_s: float = field(default=2.0, metadata={"range": (0.0, 60.0), "unit": "s"})
+    # The start waits for this heading 1-σ (with an estimator), at most max_preroll_s.
+    ready_heading_sigma_deg: float = field(default=2.0, metadata={"range": (0.01, 180.0), "unit": "deg"})
+    max_preroll_s: float = field(default=20.0, metadata={"range": (0.0, 600.0), "unit": "s"})
     tail_s: float = field(default=0.5, metadata={"range": (0.0, 60.0), "unit": "s"})
     # Keep raw measurements in the log (for plots and replay); costs memory on long runs.
     keep_measurements: bool = True
@@ -107,7 +115,7 @@ def fly(
     controller.reset()
 
     tick = 1.0 / config.control_rate_hz
-    n = int(np.ceil((config.preroll_s + trajectory.duration + config.tail_s) / tick)) + 1
+    n = int(np.ceil((max(config.preroll_s, config.max_preroll_s) + trajectory.duration + config.tail_s) / tick)) + 1
     t_log = np.zeros(n)
     p_log, v_log, rates_log = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
     q_log = np.zeros((n, 4))
@@ -118,8 +126,10 @@ def fly(
     kept: dict[str, list] = {"imu": [], "gnss": [], "mag": [], "attitude": []}
     kinds = {ImuSample: "imu", GnssFix: "gnss", MagSample: "mag", AttitudeSample: "attitude"}
     mass = sim.vehicle.mass
+    ready_sigma = np.radians(config.ready_heading_sigma_deg)
+    t_start: float | None = None
     crashed = False
-    k_end = n
+    k = 0
     for k in range(n):
         t = k * tick
         for arrival, m in vehicle.advance(t):
@@ -128,13 +138,17 @@ def fly(
             if config.keep_measurements and not isinstance(m, ImuSample):
                 kept[kinds[type(m)]].append(m)
         truth = _truth_nav(vehicle)
-        tau = t - config.preroll_s
         est = None
         if estimator is not None:
             est = estimator.state_at(t)
             if est is not None:
                 est_p[k], est_v[k], est_q[k] = est.p, est.v, est.q
-        use_est = state_source == "ekf" and tau >= 0.0
+        if t_start is None and t >= config.preroll_s - 1e-9:
+            ready = estimator is None or (est is not None and est.heading_sigma <= ready_sigma)
+            if ready or t >= config.max_preroll_s - 1e-9:
+                t_start = t
+        tau = t - t_start if t_start is not None else -config.preroll_s
+        use_est = state_source == "ekf" and t_start is not None
         if use_est and est is None:
             raise RuntimeError("estimator not aligned after the pre-roll; lengthen preroll_s")
         state = est if use_est else truth
@@ -147,15 +161,17 @@ def fly(
         rates_log[k], thrust_log[k] = cmd.body_rates, cmd.thrust
         if vehicle.crashed:
             crashed = True
-            k_end = k + 1
             break
-    sl = slice(0, k_end)
+        if t_start is not None and tau >= trajectory.duration + config.tail_s - 1e-9:
+            break
+    sl = slice(0, k + 1)
+    t_start = t_log[k] + 1.0 if t_start is None else t_start
     return FlightLog(
-        t=t_log[sl], tau=t_log[sl] - config.preroll_s, p=p_log[sl], v=v_log[sl], q=q_log[sl],
+        t=t_log[sl], tau=t_log[sl] - t_start, p=p_log[sl], v=v_log[sl], q=q_log[sl],
         rates=rates_log[sl], thrust=thrust_log[sl], solve_ms=solve_log[sl],
         est_p=None if est_p is None else est_p[sl], est_v=None if est_v is None else est_v[sl],
         est_q=None if est_q is None else est_q[sl],
-        crashed=crashed, completed=not crashed and k_end == n,
+        crashed=crashed, completed=not crashed and t_log[k] - t_start >= trajectory.duration + config.tail_s - 1e-6,
         wall_s=time.perf_counter() - wall0, measurements=kept if config.keep_measurements else {},
         estimator_health=estimator.health() if estimator is not None and hasattr(estimator, "health") else {},
     )
