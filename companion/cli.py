@@ -19,6 +19,8 @@ def _experiment_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--noise", action="append", default=[], metavar="KEY=VALUE", help="sensor override, e.g. gnss.sigma=0.05")
     p.add_argument("--world", action="append", default=[], metavar="KEY=VALUE",
                    help="simulated airframe differs from the configured one (model error), e.g. mass=0.935")
+    p.add_argument("--datasheet", action="store_true",
+                   help="configure the estimator's IMU noise from the simulated IMU (after --noise)")
     p.add_argument("--preset", default=None, help="estimator noise preset (see estimator.presets)")
     p.add_argument("--config", action="append", default=[], type=Path, help="extra TOML merged over the defaults")
     p.add_argument("--fault", action="append", default=[], metavar="KIND@T[:DURATION]")
@@ -66,6 +68,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=2, help="refinement rounds after the ladder")
     p.add_argument("--jobs", type=int, default=None, help="parallel flights (default: all cores)")
     p.add_argument("--preset", default=None, help="estimator noise preset (see estimator.presets)")
+    p.add_argument("--untuned", action="store_true",
+                   help="keep the preset's IMU noise instead of configuring it from each case's simulated IMU")
     p.add_argument("--noise", action="append", default=[], metavar="KEY=VALUE", help="sensor override for every case")
     p.add_argument("--config", action="append", default=[], type=Path, help="extra TOML merged over the defaults")
     p.add_argument("--json", action="store_true", help="print one JSON object")

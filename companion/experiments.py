@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -104,7 +105,20 @@ def _settings_for(args) -> ExperimentSettings:
     # The estimator is told the latency a careful integrator would configure: the true
     # one, unless the experiment is to show what leaving it uncompensated costs.
     est = dataclasses.replace(est, gnss_latency_s=0.0 if args.no_compensation else args.delay)
+    if getattr(args, "datasheet", False):
+        est = dataclasses.replace(est, noise=imu_noise_from_sensor(est.noise_params, sim.imu))
     return dataclasses.replace(settings, sim=sim, estimator=est)
+
+
+def imu_noise_from_sensor(noise: NoiseParams, imu: ImuConfig) -> NoiseParams:
+    """The filter's IMU noise densities set from the (simulated) IMU's datasheet values, as an
+    integrator configures a new sensor: white noise σ per sample at ``rate_hz`` is a density
+    σ/sqrt(rate); bias walks carry over as they are."""
+    root = math.sqrt(imu.rate_hz)
+    return dataclasses.replace(
+        noise, gyro_noise=imu.gyro_noise / root, accel_noise=imu.accel_noise / root,
+        gyro_bias_walk=imu.gyro_bias_walk, accel_bias_walk=imu.accel_bias_walk,
+    )
 
 
 def _estimator_latency(settings: ExperimentSettings) -> dict[type, float]:

@@ -18,8 +18,9 @@ level scales the same noise draws, so it does up to the controller's own variabi
 What the estimator is told: GNSS fixes carry their σ (the simulator's GST, which the
 default preset uses with a floor), FC attitude samples carry theirs (× the preset's
 inflation), so scenarios 1 and 2 retune those measurements by themselves. The IMU noise
-densities are the preset's and are *not* raised with the simulator's; ``--preset`` (e.g.
-``thesis_table31``) changes them, as the thesis retuned by hand.
+densities follow each case's simulated IMU (``companion fly --datasheet``), as the thesis
+retuned its filter per scenario; ``--untuned`` keeps the preset's (overconfident at high
+noise), ``--preset`` picks another set.
 """
 from __future__ import annotations
 
@@ -39,7 +40,7 @@ import numpy as np
 
 from estimator import FixQuality, GnssFix, fusion
 
-from .experiments import ExperimentSettings, load_settings, run_fly
+from .experiments import ExperimentSettings, imu_noise_from_sensor, load_settings, run_fly
 
 TRACKING_LIMIT_M = 0.2
 """Thesis' specification for autonomous flight: total tracking position RMSE."""
@@ -238,10 +239,14 @@ class FlightSpec:
     preset: str | None = None
     config: tuple[Path, ...] = ()
     noise: tuple[str, ...] = ()
+    # The estimator's IMU noise is configured from each case's simulated IMU, as the thesis
+    # retuned its filter per scenario and an integrator configures a new sensor.
+    datasheet: bool = True
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> FlightSpec:
-        return cls(args.trajectory, args.mode, args.delay, args.seed, args.preset, tuple(args.config), tuple(args.noise))
+        return cls(args.trajectory, args.mode, args.delay, args.seed, args.preset, tuple(args.config), tuple(args.noise),
+                   not args.untuned)
 
 
 CASE_KEYS = ("tracking_position_rmse_m", "tracking_position3d_rmse_m", "estimation_position_rmse_m",
@@ -256,7 +261,7 @@ def fly_case(spec: FlightSpec, overrides: tuple[str, ...]) -> dict:
     args = argparse.Namespace(
         trajectory=spec.trajectory, mode=spec.mode, delay=spec.delay, seed=spec.seed, preset=spec.preset,
         config=list(spec.config), noise=list(spec.noise) + list(overrides), world=[], no_compensation=False,
-        plot=None, state="ekf", controller="mpc", compare=False,
+        plot=None, state="ekf", controller="mpc", compare=False, datasheet=spec.datasheet,
     )
     try:
         result, _ = run_fly(args)
@@ -285,7 +290,7 @@ def _estimator_view(spec: FlightSpec, plan: Plan, level: float) -> dict:
     settings = load_settings(list(spec.config), list(spec.noise))
     sim = load_settings(list(spec.config), list(spec.noise) + list(plan.overrides(level, settings))).sim
     est = settings.estimator if spec.preset is None else dataclasses.replace(settings.estimator, preset=spec.preset)
-    noise = est.noise_params
+    noise = imu_noise_from_sensor(est.noise_params, sim.imu) if spec.datasheet else est.noise_params
     reported = sim.gnss.reported_sigma_scale * np.asarray(sim.gnss.noise, dtype=float)
     fix = GnssFix(0.0, np.zeros(3), reported, FixQuality(sim.gnss.fix_quality))
     density = lambda sigma: sigma / math.sqrt(sim.imu.rate_hz)

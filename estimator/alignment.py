@@ -96,7 +96,13 @@ class Aligner:
         c = self.config
         w = np.array(self._imu)
         mean = w.mean(axis=0)
-        return bool(np.all(w.std(axis=0) <= np.repeat([c.rest_gyro_std_rad_s, c.rest_accel_std_m_s2], 3))
+        # A noisier IMU than the configured limits assume still rests: never demand less
+        # spread than 1.5x the per-sample white noise of the filter's own IMU model (the
+        # spread of a 0.5 s window of white noise is within a few % of σ).
+        rate = (len(self._t) - 1) / (self._t[-1] - self._t[0])
+        spread = np.array([c.rest_gyro_std_rad_s, c.rest_accel_std_m_s2])
+        spread = np.maximum(spread, 1.5 * np.array([self.noise.gyro_noise, self.noise.accel_noise]) * math.sqrt(rate))
+        return bool(np.all(w.std(axis=0) <= np.repeat(spread, 3))
                     and np.linalg.norm(mean[:3]) <= c.rest_gyro_rad_s
                     and abs(np.linalg.norm(mean[3:]) - GRAVITY) <= c.rest_accel_m_s2)
 

@@ -75,3 +75,16 @@ def test_heading_covariance_matches_its_error_and_shrinks_with_samples():
         assert 0.6 < np.mean(z2[n_mag]) < 1.5
     # Four samples: the heading noise share is a quarter, the tilt coupling stays.
     assert 0.25 * var[1] < var[4] < 0.5 * var[1]
+
+
+@pytest.mark.parametrize("told", [True, False])
+def test_a_noisy_imu_rests_when_the_filter_is_told_its_noise(told):
+    # 20 deg/s gyro and 1 m/s² accel white noise per sample: thesis §5.6 levels.
+    gyro_sigma, accel_sigma = math.radians(20.0), 1.0
+    noise = NoiseParams(gyro_noise=gyro_sigma / math.sqrt(RATE), accel_noise=accel_sigma / math.sqrt(RATE)) if told else NOISE
+    a = Aligner(AlignmentConfig(), noise, np.zeros(3), MagCalibration(), DECLINATION, require_mag=False)
+    a.add_fix(GnssFix(0.0, np.zeros(3), np.full(3, 0.01), FixQuality.RTK_FIXED))
+    rng = np.random.default_rng(8)
+    for k in range(1, int(RATE)):
+        a.add_imu(k / RATE, rng.normal(0, gyro_sigma, 3), np.array([0, 0, GRAVITY]) + rng.normal(0, accel_sigma, 3))
+    assert a.ready() == told

@@ -97,7 +97,8 @@ def test_report_table_and_json(settings):
     assert not data["capped"]
     # GNSS and attitude σ follow the simulator; the IMU densities stay the preset's.
     assert data["estimator_gnss_sigma_m_at_thesis_max"] == pytest.approx(0.01)
-    assert data["estimator_gyro_noise_ratio_at_thesis_max"] < 0.1
+    # Told its IMU the way an integrator configures one (FlightSpec.datasheet).
+    assert data["estimator_gyro_noise_ratio_at_thesis_max"] == pytest.approx(1.0)
     table = sweep_table(summary, plan)
     assert "Scenario 3" in table and "42.97 °/s" in table and "Acceleration (raised)" in table
     assert table.count("λ=") == data["cases"]
