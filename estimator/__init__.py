@@ -10,7 +10,7 @@ __all__ = [
 
 from . import fusion, presets, synthetic
 from .alignment import AlignmentConfig
-from .ekf import ErrorStateEKF, Innovation, InnovationGate, NoiseParams
+from .ekf import GRAVITY, ErrorStateEKF, Innovation, InnovationGate, NoiseParams
 from .facade import Estimator, EstimatorConfig
 from .history import DelayCompensatedFilter
 from .magcal import MagCalibration, fit_ellipsoid
@@ -18,7 +18,7 @@ from .presets import PRESETS
 from .synthetic import benchmark
 
 __all__ += [
-    "fusion", "presets", "synthetic", "AlignmentConfig", "ErrorStateEKF", "Innovation", "InnovationGate",
+    "GRAVITY", "fusion", "presets", "synthetic", "AlignmentConfig", "ErrorStateEKF", "Innovation", "InnovationGate",
     "NoiseParams", "Estimator", "EstimatorConfig", "DelayCompensatedFilter", "MagCalibration",
     "fit_ellipsoid", "PRESETS", "benchmark",
 ]

@@ -10,7 +10,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-GRAVITY = 9.80665
+from estimator import GRAVITY
+
 
 
 @dataclass(frozen=True)
