@@ -58,6 +58,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=None, metavar="FILE", help="write the [estimator.mag_calibration] TOML here")
     p.add_argument("--json", action="store_true")
 
+    p = sub.add_parser("identify-thrust", help="thrust model (hover throttle, curve) from a flight (TOML for --config)")
+    p.add_argument("--simulate", action="store_true", help="fly the simulated identification flight (the only input so far)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--noise", action="append", default=[], metavar="KEY=VALUE",
+                   help="simulation override, e.g. fc.thrust_curve=0.3 (the true motor curve)")
+    p.add_argument("--world", action="append", default=[], metavar="KEY=VALUE",
+                   help="simulated airframe differs from the configured one, e.g. rotor_thrust_max=8.075")
+    p.add_argument("--config", action="append", default=[], type=Path, help="extra TOML merged over the defaults")
+    p.add_argument("--out", type=Path, default=None, metavar="FILE", help="write the [thrust] TOML here")
+    p.add_argument("--json", action="store_true")
+
     p = sub.add_parser("sweep", help="maximum noise levels, race mode 3 closed loop (thesis 5.6)")
     p.add_argument("--scenario", type=int, choices=(1, 2, 3), required=True,
                    help="1 angular rate (attitude at 20°), 2 position, 3 acceleration + angular rate")
@@ -94,6 +105,21 @@ def _print_result(result: dict, args, title: str, prefixes: list[str], benchmark
             print(f"{key:28s}{v:.3f}" if isinstance(v, float) else f"{key:28s}{v}")
 
 
+def _print_calibration(result: dict, toml: str, args, keys: tuple[str, ...]) -> None:
+    """A calibration's TOML goes to ``--out``; printed: the JSON, or the TOML with ``keys``
+    as comments (so the output can itself be saved as the config file)."""
+    if args.out is not None:
+        args.out.write_text(toml)
+    if args.json:
+        print(to_json(result))
+        return
+    print(toml, end="")
+    for k in keys:
+        print(f"# {k:36s}{result[k]:.4g}")
+    if args.out is not None:
+        print(f"# written {args.out}")
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
@@ -117,18 +143,12 @@ def main(argv: list[str] | None = None) -> int:
             title = f"{args.trajectory} mode {args.mode}, delay {args.delay} s"
             _print_result(result, args, title, ["estimation"])
         elif args.command == "calibrate-mag":
-            result, toml = experiments.run_calibrate_mag(args)
-            if args.out is not None:
-                args.out.write_text(toml)
-            if args.json:
-                print(to_json(result))
-            else:
-                print(toml, end="")
-                for k in ("mag_samples", "mag_residual_rms", "mag_coverage", "mag_heading_rmse_deg_uncalibrated",
-                          "mag_heading_rmse_deg_calibrated"):
-                    print(f"# {k:36s}{result[k]:.4g}")
-                if args.out is not None:
-                    print(f"# written {args.out}")
+            _print_calibration(*experiments.run_calibrate_mag(args), args, (
+                "mag_samples", "mag_residual_rms", "mag_coverage", "mag_heading_rmse_deg_uncalibrated",
+                "mag_heading_rmse_deg_calibrated"))
+        elif args.command == "identify-thrust":
+            _print_calibration(*experiments.run_identify_thrust(args), args, (
+                "thrust_hover_throttle", "thrust_residual_rms_n", "thrust_u_min", "thrust_u_max", "thrust_samples"))
         elif args.command == "sweep":
             summary, plan = sweep.run_sweep(args.scenario, sweep.FlightSpec.from_args(args), args.steps, args.jobs)
             print(to_json(summary) if args.json else sweep.sweep_table(summary, plan))

@@ -1,5 +1,5 @@
-"""The experiment commands (``fly``, ``estimate``, ``bench``, ``trajectory``, ``calibrate-mag``): settings from
-TOML, the pieces built from them, a lockstep run, its metrics."""
+"""The experiment commands (``fly``, ``estimate``, ``bench``, ``trajectory``, ``calibrate-mag``,
+``identify-thrust``): settings from TOML, the pieces built from them, a lockstep run, its metrics."""
 from __future__ import annotations
 
 import dataclasses
@@ -17,8 +17,8 @@ from offboard import GeometricConfig, GeometricController, MpcConfig, MpcControl
 from offboard import library
 from offboard.library import LibraryConfig
 from offboard.stats import trajectory_statistics
-from offboard.thrust_model import ThrustModel
-from sitl import SimConfig, calibration_dance, heading_errors, lockstep_speed
+from offboard.thrust_model import ThrustModel, identify_thrust
+from sitl import SimConfig, calibration_dance, heading_errors, lockstep_speed, thrust_identification_flight
 from sitl.lockstep import LockstepConfig, flight_metrics, fly
 
 from .config import CONFIG_DIR, ConfigError, apply_overrides, build, load_toml, merge
@@ -202,6 +202,40 @@ def run_calibrate_mag(args) -> tuple[dict, str]:
         "fitted = true\n"
         f"residual_rms = {cal.residual_rms:.6g}\n"
         f"coverage = {cal.coverage:.6g}\n"
+    )
+    return result, toml
+
+
+def run_identify_thrust(args) -> tuple[dict, str]:
+    """Simulated thrust identification flight in the ``[sim]`` world (``--noise``, e.g.
+    ``fc.thrust_curve=0.3``) with the ``--world`` airframe, flown on the configured thrust
+    model and fitted with the configured mass and motor time constant; returns the JSON
+    result and the ``[thrust]`` TOML table to store. ``sim_*``: the simulated truth."""
+    if not args.simulate:
+        raise ValueError("identify-thrust: no flight-log input exists yet; use --simulate")
+    t0 = time.perf_counter()
+    settings = load_settings(args.config, args.noise, world_overrides=args.world)
+    vehicle, sim = settings.vehicle, settings.sim
+    u, specific_force_z = thrust_identification_flight(sim, args.seed, prior=settings.thrust, mass=vehicle.mass)
+    fit = identify_thrust(u, vehicle.mass * specific_force_z, dt=1.0 / sim.imu.rate_hz,
+                          motor_time_constant=vehicle.motor_time_constant)
+    model = fit.model
+    true_model = ThrustModel(thrust_max=sim.vehicle.thrust_max, curve=sim.fc.thrust_curve)
+    result = {
+        "thrust_max": model.thrust_max, "thrust_curve": model.curve,
+        "thrust_hover_throttle": model.hover_throttle(vehicle.hover_thrust),
+        "thrust_residual_rms_n": fit.residual_rms_n, "thrust_u_min": fit.u_min, "thrust_u_max": fit.u_max,
+        "thrust_samples": fit.samples,
+        "prior_hover_throttle": settings.thrust.hover_throttle(vehicle.hover_thrust),
+        "sim_thrust_max": true_model.thrust_max, "sim_thrust_curve": true_model.curve,
+        "sim_hover_throttle": true_model.hover_throttle(sim.vehicle.hover_thrust),
+        "wall_s": time.perf_counter() - t0,
+    }
+    toml = (
+        "# companion identify-thrust: T = thrust_max (curve u^2 + (1 - curve) u), u the FC's normalised thrust\n"
+        "[thrust]\n"
+        f"thrust_max = {model.thrust_max:.6g}\n"
+        f"curve = {model.curve:.6g}\n"
     )
     return result, toml
 

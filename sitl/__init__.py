@@ -3,7 +3,7 @@ from .fc import FcConfig, FcMode, FlightController
 from .sensors import (
     AttitudeConfig, AttitudeSensor, GnssConfig, GnssSensor, ImuConfig, ImuSensor, MagConfig, MagSensor,
 )
-from .scenarios import calibration_dance, heading_errors
+from .scenarios import calibration_dance, heading_errors, thrust_identification_flight
 from .vehicle import SimConfig, SimVehicle, TruthState, hover_throttle, lockstep_speed
 from .world import GroundConfig, World
 
@@ -11,7 +11,7 @@ __all__ = [
     "FcConfig", "FcMode", "FlightController",
     "AttitudeConfig", "AttitudeSensor", "GnssConfig", "GnssSensor", "ImuConfig", "ImuSensor",
     "MagConfig", "MagSensor",
-    "calibration_dance", "heading_errors",
+    "calibration_dance", "heading_errors", "thrust_identification_flight",
     "SimConfig", "SimVehicle", "TruthState", "hover_throttle", "lockstep_speed",
     "GroundConfig", "World",
 ]

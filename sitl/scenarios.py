@@ -1,4 +1,5 @@
-"""Scripted scenarios that need no flight: the magnetometer calibration dance.
+"""Scripted calibration scenarios: the magnetometer dance (no flight) and the thrust
+identification flight.
 
 The dance is kinematic: the vehicle is turned by hand (or on a gimbal) through a spin about
 world up, a slower tumble about body x and a slower roll about body y, at incommensurate
@@ -6,6 +7,13 @@ rates, so that the field seen in the body sweeps the whole sphere — what an el
 needs (with one body axis only ever tumbled, the field's component along it would stay
 below cos(inclination)). The magnetometer samples it at its own rate with its configured
 noise and hard/soft iron.
+
+The thrust identification flight: hovering, the vehicle flies vertical acceleration pulses
+of growing amplitude (thrust from ~1/3 g to 3 g) with zero body rates, held there by a
+vertical position/velocity loop on the truth state that maps thrust to the setpoint with
+the configured (prior, possibly wrong) thrust model — the feedback keeps it airborne and in
+place whatever the prior's error. It logs the normalised setpoint and the IMU's specific
+force along body z for ``offboard.thrust_model.identify_thrust``.
 """
 from __future__ import annotations
 
@@ -13,9 +21,12 @@ import numpy as np
 
 from estimator import quaternion as quat
 from estimator.magcal import MagCalibration
-from estimator.measurements import MagSample
+from estimator.measurements import ImuSample, MagSample
+from offboard.model import GRAVITY
+from offboard.thrust_model import ThrustModel
 
 from .sensors import MagConfig, MagSensor
+from .vehicle import SimConfig, SimVehicle
 from .world import Q, ROW_SIZE
 
 DANCE_PERIODS_S = (7.0, 17.0, 29.0)
@@ -50,3 +61,60 @@ def heading_errors(mag: MagConfig, calibration: MagCalibration, n: int = 360) ->
     raw = quat.rotate_inverse(q, field_w) @ np.array(mag.soft_iron).T + np.array(mag.hard_iron)
     m = quat.rotate(q, calibration.apply(raw))
     return quat.wrap_angle(np.arctan2(m[:, 1], m[:, 0]) - np.arctan2(field_w[:, 1], field_w[:, 0]))
+
+
+def vertical_pulses(cycles: int, period_s: float, peak_accel: float, rate_hz: float) -> np.ndarray:
+    """Vertical acceleration reference (m/s², one value per control tick): per cycle a pulse
+    of +A for a quarter period and -A/3 for the rest, A rising linearly to ``peak_accel``
+    so the setpoint visits many levels. Every cycle ends at rest; odd cycles run reversed
+    (the slow descent first) so the altitude comes back, and the rotor drag a vertical
+    speed adds at a given thrust is of opposite sign in the two halves and largely cancels
+    in the fit."""
+    n = int(round(period_s * rate_hz))
+    up = n // 4
+    shape = np.full(n, -up / (n - up))
+    shape[:up] = 1.0
+    amplitude = peak_accel * np.arange(1, cycles + 1) / cycles
+    return np.concatenate([a * (shape if j % 2 == 0 else shape[::-1]) for j, a in enumerate(amplitude)])
+
+
+def thrust_identification_flight(
+    sim: SimConfig, seed: int = 0, *, prior: ThrustModel, mass: float, cycles: int = 12, period_s: float = 0.4,
+    peak_accel: float = 2.0 * GRAVITY, altitude_m: float = 3.0, lead_in_s: float = 0.5,
+    control_rate_hz: float = 100.0, gains: tuple[float, float] = (4.0, 4.0),
+) -> tuple[np.ndarray, np.ndarray]:
+    """Fly the pulses (see module docstring) and return, per IMU sample, the normalised
+    thrust setpoint in effect over the interval ending there and the measured specific
+    force along body z (m/s²): a time series every ``1 / sim.imu.rate_hz`` s.
+
+    ``prior``/``mass``: what the pilot believes (configured thrust model and mass); the
+    loop turns ``mass (g + a_ref + kp e_z + kd e_v)`` into a setpoint with them. The rotors
+    lag the setpoint by the motor time constant: fit with ``identify_thrust(...,
+    motor_time_constant=...)``. Rotor drag stays small: vertical speed peaks at
+    ``peak_accel * period_s / 4`` (2 m/s by default, ``d_z v`` = 0.2 m/s² with the default
+    drag, against 3-29 m/s² of specific force).
+    """
+    ratio = sim.imu.rate_hz / control_rate_hz
+    if abs(ratio - round(ratio)) > 1e-9:
+        raise ValueError("the IMU rate must be a multiple of the control rate (setpoint held between samples)")
+    accel_ref = np.concatenate([np.zeros(int(round(lead_in_s * control_rate_hz))),
+                                vertical_pulses(cycles, period_s, peak_accel, control_rate_hz)])
+    dt = 1.0 / control_rate_hz
+    v_ref = np.cumsum(accel_ref) * dt
+    z_ref = altitude_m + np.cumsum(v_ref) * dt
+    kp, kd = gains
+    vehicle = SimVehicle(sim, seed=seed, position=(0.0, 0.0, altitude_m), hovering=True)
+    u_cmd = np.empty(len(accel_ref))
+    imu: list[ImuSample] = []
+    for k, a in enumerate(accel_ref):
+        x = vehicle.truth()
+        a_des = a + kp * (z_ref[k] - x.p[2]) + kd * (v_ref[k] - x.v[2])
+        u_cmd[k] = prior.normalized(max(mass * (GRAVITY + a_des), 0.0))
+        vehicle.set_setpoint(np.zeros(3), u_cmd[k])
+        imu.extend(m for _, m in vehicle.advance((k + 1) * dt) if isinstance(m, ImuSample))
+        if vehicle.crashed:
+            raise RuntimeError(f"thrust identification flight crashed at t = {vehicle.t:.2f} s")
+    t = np.array([m.t for m in imu])
+    tick = np.ceil(t * control_rate_hz - 1e-6).astype(int) - 1
+    keep = tick >= 0
+    return u_cmd[tick[keep]], np.array([m.accel[2] for m in imu])[keep]
