@@ -47,6 +47,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("estimate", help="open-loop estimation experiment (thesis 5.4)")
     _experiment_args(p)
+    p.add_argument("--compare", action="store_true", help="with --delay: also run it uncompensated and report both")
 
     p = sub.add_parser("calibrate-mag", help="magnetometer hard/soft-iron calibration (TOML for --config)")
     p.add_argument("--simulate", action="store_true", help="fit a simulated calibration dance (the only input so far)")
@@ -99,7 +100,12 @@ def _print_result(result: dict, args, title: str, prefixes: list[str], benchmark
         if f"{prefix}_position_rmse_m" in result:
             print(error_table(result, prefix, f"{title}: {prefix} error", benchmark if prefix == "tracking" else None))
             print()
-    for key in ("completed", "crashed", "mpc_solve_ms_median", "mpc_solve_ms_p99", "wall_s"):
+    if "uncompensated_position_rmse_m" in result:
+        print(error_table(result, "uncompensated", f"{title}: same delay left uncompensated"))
+        print()
+    for key in ("estimation_nees_mean", "gnss_nis_mean_per_dof", "mag_nis_mean_per_dof", "attitude_nis_mean_per_dof",
+                "gnss_rejected", "mag_rejected", "controller_fallbacks",
+                "completed", "crashed", "mpc_solve_ms_median", "mpc_solve_ms_p99", "wall_s"):
         if key in result and result[key] is not None:
             v = result[key]
             print(f"{key:28s}{v:.3f}" if isinstance(v, float) else f"{key:28s}{v}")

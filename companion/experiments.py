@@ -11,14 +11,16 @@ from pathlib import Path
 
 import numpy as np
 
-from estimator import AttitudeSample, Estimator, EstimatorConfig, GnssFix, MagCalibration, MagSample, fit_ellipsoid
-from offboard import GeometricConfig, GeometricController, MpcConfig, MpcController, VehicleParams
-
-from offboard import library
-from offboard.library import LibraryConfig
+from estimator import (
+    AttitudeSample, Estimator, EstimatorConfig, GnssFix, MagCalibration, MagSample, NoiseParams, fit_ellipsoid,
+)
+from offboard import (
+    GeometricConfig, GeometricController, LibraryConfig, MpcConfig, MpcController, Pilot, PilotConfig, VehicleParams,
+    library,
+)
 from offboard.stats import trajectory_statistics
 from offboard.thrust_model import ThrustModel, identify_thrust
-from sitl import SimConfig, calibration_dance, heading_errors, lockstep_speed, thrust_identification_flight
+from sitl import ImuConfig, SimConfig, calibration_dance, heading_errors, lockstep_speed, thrust_identification_flight
 from sitl.lockstep import LockstepConfig, flight_metrics, fly
 
 from .config import CONFIG_DIR, ConfigError, apply_overrides, build, load_toml, merge
@@ -126,20 +128,27 @@ def _estimator_latency(settings: ExperimentSettings) -> dict[type, float]:
     return {GnssFix: e.gnss_latency_s, MagSample: e.mag_latency_s, AttitudeSample: e.attitude_latency_s}
 
 
-def _controller(name: str, settings: ExperimentSettings):
-    if name == "geometric":
-        return GeometricController(settings.vehicle, settings.geometric)
-    if name == "mpc":
-        return MpcController(settings.vehicle, settings.mpc)
-    raise ValueError(f"unknown controller {name!r}: mpc or geometric")
+def make_pilot(controller: str, settings: ExperimentSettings, with_estimator: bool = True) -> Pilot:
+    """The configured Pilot: ``controller`` ("mpc" or "geometric") with the geometric
+    fallback, the thrust model and (``with_estimator``) a fresh estimator."""
+    if controller == "geometric":
+        ctrl = GeometricController(settings.vehicle, settings.geometric)
+    elif controller == "mpc":
+        ctrl = MpcController(settings.vehicle, settings.mpc)
+    else:
+        raise ValueError(f"unknown controller {controller!r}: mpc or geometric")
+    estimator = Estimator(settings.estimator) if with_estimator else None
+    # Simulated time does not wait for a slow solve, so lockstep flies without a budget and
+    # stays deterministic; solve times are still measured and reported.
+    return Pilot(ctrl, settings.vehicle, settings.thrust, estimator,
+                 PilotConfig(solve_budget_ms=None, fallback=settings.geometric))
 
 
 def _run(args, settings: ExperimentSettings, state_source: str, with_estimator: bool, plot_tracking: bool = True):
     traj = load_trajectory(args.trajectory, args.mode)
-    estimator = Estimator(settings.estimator) if with_estimator else None
     log = fly(
-        traj, settings.sim, _controller(getattr(args, "controller", "geometric"), settings), settings.thrust,
-        estimator=estimator, estimator_latency=_estimator_latency(settings), state_source=state_source,
+        traj, settings.sim, make_pilot(getattr(args, "controller", "geometric"), settings, with_estimator),
+        estimator_latency=_estimator_latency(settings), state_source=state_source,
         seed=args.seed, config=settings.lockstep,
     )
     if args.plot is not None:
@@ -171,6 +180,18 @@ def run_estimate(args) -> dict:
     out = {k: v for k, v in m.items() if k.startswith("estimation_")}
     out.update({"completed": m["completed"], "crashed": m["crashed"], "wall_s": m["wall_s"]})
     out["estimator_health"] = log.estimator_health
+    health = log.estimator_health
+    for kind in ("gnss", "gnss_velocity", "mag", "attitude"):
+        if kind in health:
+            out[f"{kind}_nis_mean_per_dof"] = health[kind]["nis_mean_per_dof"]
+            out[f"{kind}_rejected"] = health[kind]["rejected"]
+    if args.compare and args.delay > 0.0 and not args.no_compensation:
+        # What compensation buys: the same flight with the estimator told "no latency".
+        args.no_compensation = True
+        ulog, _ = _run(args, _settings_for(args), "truth", with_estimator=True, plot_tracking=False)
+        args.no_compensation = False
+        um = flight_metrics(ulog, traj)
+        out.update({f"uncompensated_{k[len('estimation_'):]}": v for k, v in um.items() if k.startswith("estimation_")})
     return out
 
 

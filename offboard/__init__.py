@@ -20,3 +20,7 @@ from .polynomial import PolynomialTrajectory, TimeAllocation, min_snap_coefficie
 from .stats import trajectory_statistics
 
 __all__ += ["SampledTrajectory", "export_csv", "load_csv", "reference_from_flat", "twist_yaw", "TRAJECTORY_NAMES", "CircleTrajectory", "HoverTrajectory", "LibraryConfig", "make_trajectory", "PolynomialTrajectory", "TimeAllocation", "min_snap_coefficients", "plan_min_snap", "trajectory_statistics"]
+from . import library
+from .pilot import Pilot, PilotCommand, PilotConfig
+
+__all__ += ["library", "Pilot", "PilotCommand", "PilotConfig"]

@@ -24,10 +24,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from estimator import AttitudeSample, GnssFix, ImuSample, MagSample, NavState
+from estimator import quaternion as quat
 from offboard import Trajectory
-from offboard.control import Controller
+from offboard.pilot import Pilot
 from offboard.stats import trajectory_statistics
-from offboard.thrust_model import ThrustModel
 
 from .metrics import pose_errors
 from .vehicle import SimConfig, SimVehicle
@@ -37,7 +37,9 @@ from .vehicle import SimConfig, SimVehicle
 class FlightLog:
     """Per control tick: ``t`` (N,) process time, ``tau`` (N,) trajectory time, truth
     ``p``/``v`` (N, 3) and ``q`` (N, 4), estimate ``est_p``/``est_q`` (or None), commands
-    ``rates`` (N, 3) and ``thrust`` (N,) mass-normalised, and controller ``solve_ms`` (N,)."""
+    ``rates`` (N, 3) and ``thrust`` (N,) mass-normalised, controller ``solve_ms`` (N,), and
+    ``est_nees`` (N,) the normalised estimation error squared of position, attitude and
+    velocity (9 dof: a consistent filter averages 9)."""
 
     t: np.ndarray
     tau: np.ndarray
@@ -50,11 +52,13 @@ class FlightLog:
     est_p: np.ndarray | None
     est_v: np.ndarray | None
     est_q: np.ndarray | None
+    est_nees: np.ndarray | None
     crashed: bool
     completed: bool
     wall_s: float
     measurements: dict[str, list] = field(default_factory=dict)
     estimator_health: dict = field(default_factory=dict)
+    pilot_counters: dict = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -74,36 +78,44 @@ def _truth_nav(vehicle: SimVehicle) -> NavState:
     return NavState(t=s.t, p=s.p.copy(), v=s.v.copy(), q=s.q.copy(), omega=s.omega.copy())
 
 
-def _deliver(estimator, arrival: float, m, latency: dict[type, float]) -> None:
+def _deliver(sink, arrival: float, m, latency: dict[type, float]) -> None:
+    """Hand a measurement to ``sink`` (an Estimator or a Pilot) stamped as a link would."""
     m = dataclasses.replace(m, t=arrival - latency.get(type(m), 0.0))
     if isinstance(m, ImuSample):
-        estimator.add_imu(m)
+        sink.add_imu(m)
     elif isinstance(m, GnssFix):
-        estimator.add_gnss(m)
+        sink.add_gnss(m)
     elif isinstance(m, MagSample):
-        estimator.add_mag(m)
+        sink.add_mag(m)
     elif isinstance(m, AttitudeSample):
-        estimator.add_attitude(m)
+        sink.add_attitude(m)
+
+
+def _nees(est: NavState, truth: NavState) -> float:
+    """``e^T P^-1 e`` over [δp, δθ, δv] in the filter's convention (δθ world frame:
+    q_true = Exp(δθ) ⊗ q_est)."""
+    dtheta = quat.log(quat.multiply(truth.q, quat.conjugate(est.q)))
+    e = np.concatenate([truth.p - est.p, dtheta, truth.v - est.v])
+    return float(e @ np.linalg.solve(est.covariance[:9, :9], e))
 
 
 def fly(
     trajectory: Trajectory,
     sim: SimConfig,
-    controller: Controller,
-    thrust_model: ThrustModel,
+    pilot: Pilot,
     *,
-    estimator=None,
     estimator_latency: dict[type, float] | None = None,
     state_source: str = "truth",
     seed: int = 0,
     config: LockstepConfig = LockstepConfig(),
 ) -> FlightLog:
-    """Fly ``trajectory`` in lockstep and return the log.
+    """Fly ``trajectory`` in lockstep with ``pilot`` and return the log.
 
-    ``estimator``: an ``estimator.Estimator`` fed with every measurement (required for
-    ``state_source="ekf"``); ``estimator_latency``: latency per measurement type that the
+    The pilot's estimator (if it has one) is fed every measurement; it is required for
+    ``state_source="ekf"``. ``estimator_latency``: latency per measurement type that the
     estimator is told (re-stamping, see the module docstring).
     """
+    estimator = pilot.estimator
     if state_source not in ("truth", "ekf"):
         raise ValueError(f"state_source must be 'truth' or 'ekf', not {state_source!r}")
     if state_source == "ekf" and estimator is None:
@@ -112,7 +124,7 @@ def fly(
     wall0 = time.perf_counter()
     start = trajectory.sample(0.0)
     vehicle = SimVehicle(sim, seed=seed, position=tuple(start.p[0]), yaw=float(start.yaw[0]), hovering=True)
-    controller.reset()
+    pilot.reset()
 
     tick = 1.0 / config.control_rate_hz
     n = int(np.ceil((max(config.preroll_s, config.max_preroll_s) + trajectory.duration + config.tail_s) / tick)) + 1
@@ -120,12 +132,12 @@ def fly(
     p_log, v_log, rates_log = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
     q_log = np.zeros((n, 4))
     thrust_log, solve_log = np.zeros(n), np.zeros(n)
+    nees = np.full(n, np.nan)
     est_p = np.full((n, 3), np.nan) if estimator is not None else None
     est_v = np.full((n, 3), np.nan) if estimator is not None else None
     est_q = np.full((n, 4), np.nan) if estimator is not None else None
     kept: dict[str, list] = {"imu": [], "gnss": [], "mag": [], "attitude": []}
     kinds = {ImuSample: "imu", GnssFix: "gnss", MagSample: "mag", AttitudeSample: "attitude"}
-    mass = sim.vehicle.mass
     ready_sigma = np.radians(config.ready_heading_sigma_deg)
     t_start: float | None = None
     crashed = False
@@ -134,15 +146,16 @@ def fly(
         t = k * tick
         for arrival, m in vehicle.advance(t):
             if estimator is not None:
-                _deliver(estimator, arrival, m, latency)
+                _deliver(pilot, arrival, m, latency)
             if config.keep_measurements and not isinstance(m, ImuSample):
                 kept[kinds[type(m)]].append(m)
         truth = _truth_nav(vehicle)
         est = None
         if estimator is not None:
-            est = estimator.state_at(t)
+            est = pilot.estimate(t)
             if est is not None:
                 est_p[k], est_v[k], est_q[k] = est.p, est.v, est.q
+                nees[k] = _nees(est, truth)
         if t_start is None and t >= config.preroll_s - 1e-9:
             ready = estimator is None or (est is not None and est.heading_sigma <= ready_sigma)
             if ready or t >= config.max_preroll_s - 1e-9:
@@ -152,10 +165,9 @@ def fly(
         if use_est and est is None:
             raise RuntimeError("estimator not aligned after the pre-roll; lengthen preroll_s")
         state = est if use_est else truth
-        w0 = time.perf_counter()
-        cmd = controller.update(tau, state, trajectory)
-        solve_log[k] = getattr(controller, "last_solve_ms", (time.perf_counter() - w0) * 1e3)
-        vehicle.set_setpoint(cmd.body_rates, float(thrust_model.normalized(cmd.thrust * mass)), cmd.angular_accel)
+        cmd = pilot.command(t, tau, state, trajectory)
+        solve_log[k] = cmd.solve_ms
+        vehicle.set_setpoint(cmd.body_rates, cmd.thrust_normalized, cmd.angular_accel)
         t_log[k] = t
         p_log[k], v_log[k], q_log[k] = truth.p, truth.v, truth.q
         rates_log[k], thrust_log[k] = cmd.body_rates, cmd.thrust
@@ -170,10 +182,11 @@ def fly(
         t=t_log[sl], tau=t_log[sl] - t_start, p=p_log[sl], v=v_log[sl], q=q_log[sl],
         rates=rates_log[sl], thrust=thrust_log[sl], solve_ms=solve_log[sl],
         est_p=None if est_p is None else est_p[sl], est_v=None if est_v is None else est_v[sl],
-        est_q=None if est_q is None else est_q[sl],
+        est_q=None if est_q is None else est_q[sl], est_nees=nees[sl],
         crashed=crashed, completed=not crashed and t_log[k] - t_start >= trajectory.duration + config.tail_s - 1e-6,
         wall_s=time.perf_counter() - wall0, measurements=kept if config.keep_measurements else {},
-        estimator_health=estimator.health() if estimator is not None and hasattr(estimator, "health") else {},
+        estimator_health=estimator.health() if estimator is not None else {},
+        pilot_counters=dict(pilot.counters),
     )
 
 
@@ -187,12 +200,14 @@ def flight_metrics(log: FlightLog, trajectory: Trajectory) -> dict:
         if log.est_p is not None:
             ok = inside & np.all(np.isfinite(log.est_p), axis=1)
             out.update(pose_errors(log.est_p[ok], log.est_q[ok], log.p[ok], log.q[ok], "estimation"))
+            out["estimation_nees_mean"] = float(np.mean(log.est_nees[ok]))
     solve = log.solve_ms[inside] if inside.any() else log.solve_ms
     out.update(
         {
             "mpc_solve_ms_median": float(np.median(solve)) if solve.size else None,
             "mpc_solve_ms_p99": float(np.percentile(solve, 99)) if solve.size else None,
             "mpc_solve_ms_max": float(np.max(solve)) if solve.size else None,
+            "controller_fallbacks": int(sum(v for k, v in log.pilot_counters.items() if k != "ticks")),
             "completed": bool(log.completed),
             "crashed": bool(log.crashed),
         }

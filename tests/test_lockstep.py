@@ -5,9 +5,8 @@ from dataclasses import replace
 import pytest
 
 from companion.cli import main
-from companion.experiments import load_settings
-from estimator import AttitudeSample, Estimator, GnssFix, MagSample
-from offboard import GeometricController, MpcController
+from companion.experiments import load_settings, make_pilot
+from estimator import AttitudeSample, GnssFix, MagSample
 from companion.experiments import make_trajectory
 from sitl.lockstep import LockstepConfig, flight_metrics, fly
 
@@ -22,10 +21,9 @@ DESIGN_KEYS = {
 def _fly(trajectory, controller, state="truth", delay=0.0, compensate=True, seed=0):
     s = load_settings()
     sim = replace(s.sim, gnss=replace(s.sim.gnss, latency=delay))
-    est_cfg = replace(s.estimator, gnss_latency_s=delay if compensate else 0.0)
-    latency = {GnssFix: est_cfg.gnss_latency_s, MagSample: 0.0, AttitudeSample: 0.0}
-    ctrl = GeometricController(s.vehicle, s.geometric) if controller == "geometric" else MpcController(s.vehicle, s.mpc)
-    log = fly(trajectory, sim, ctrl, s.thrust, estimator=Estimator(est_cfg), estimator_latency=latency,
+    s = replace(s, sim=sim, estimator=replace(s.estimator, gnss_latency_s=delay if compensate else 0.0))
+    latency = {GnssFix: s.estimator.gnss_latency_s, MagSample: 0.0, AttitudeSample: 0.0}
+    log = fly(trajectory, sim, make_pilot(controller, s), estimator_latency=latency,
               state_source=state, seed=seed, config=LockstepConfig(keep_measurements=False))
     return flight_metrics(log, trajectory)
 
@@ -94,3 +92,24 @@ def test_plot_option_writes_the_figures(tmp_path, capsys):
     names = {p.name for p in tmp_path.glob("*.png")}
     assert {"trajectory_3d.png", "estimation_position.png", "estimation_error.png", "estimation_attitude.png"} <= names
     assert all(p.stat().st_size > 10_000 for p in tmp_path.glob("*.png"))
+
+
+def test_solver_failures_are_flown_on_the_fallback_and_counted():
+    s = load_settings()
+    pilot = make_pilot("mpc", s, with_estimator=False)
+    circle = make_trajectory("circle", 1)
+    original = pilot.controller.update
+    calls = {"n": 0}
+
+    def update(t, state, trajectory):
+        calls["n"] += 1
+        if calls["n"] == 400:  # half a second of failed solves, mid-circle at speed
+            pilot.controller.fail_next(50)
+        return original(t, state, trajectory)
+
+    pilot.controller.update = update
+    log = fly(circle, s.sim, pilot, config=LockstepConfig(keep_measurements=False))
+    m = flight_metrics(log, circle)
+    assert m["completed"] and m["controller_fallbacks"] >= 50
+    assert log.pilot_counters["solver_failure"] == 50
+    assert m["tracking_position_rmse_m"] < 0.05
