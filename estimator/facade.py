@@ -95,6 +95,18 @@ class Estimator:
 
     # --- inputs -------------------------------------------------------------------------
 
+    def add(self, sample: ImuSample | GnssFix | MagSample | AttitudeSample) -> str | None:
+        """Any measurement, dispatched on its type to the ``add_*`` below."""
+        if isinstance(sample, ImuSample):
+            return self.add_imu(sample)
+        if isinstance(sample, GnssFix):
+            return self.add_gnss(sample)
+        if isinstance(sample, MagSample):
+            return self.add_mag(sample)
+        if isinstance(sample, AttitudeSample):
+            return self.add_attitude(sample)
+        raise TypeError(f"not a measurement: {type(sample).__name__}")
+
     def add_imu(self, sample: ImuSample) -> None:
         """Predict to the sample's time (or collect it for alignment)."""
         imu = (*np.asarray(sample.gyro, dtype=float).tolist(), *np.asarray(sample.accel, dtype=float).tolist())

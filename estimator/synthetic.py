@@ -173,18 +173,6 @@ def generate(spec: SyntheticSpec = SyntheticSpec()) -> SyntheticRun:
     return run
 
 
-def feed(estimator, sample) -> None:
-    """Hand one sample to the matching ``Estimator.add_*``."""
-    if isinstance(sample, ImuSample):
-        estimator.add_imu(sample)
-    elif isinstance(sample, GnssFix):
-        estimator.add_gnss(sample)
-    elif isinstance(sample, MagSample):
-        estimator.add_mag(sample)
-    else:
-        estimator.add_attitude(sample)
-
-
 @dataclass
 class RunErrors:
     """Estimation errors at the recorded IMU samples after alignment: ``t`` (k,),
@@ -223,7 +211,7 @@ def evaluate(estimator, run: SyntheticRun, record_every: int = 4) -> RunErrors:
     index = {float(ti): i for i, ti in enumerate(run.t)}
     events = run.events
     for j, (arrival, sample) in enumerate(events):
-        feed(estimator, sample)
+        estimator.add(sample)
         nxt = events[j + 1][0] if j + 1 < len(events) else math.inf
         i = index.get(float(arrival))
         if i is not None and i % record_every == 0 and nxt > arrival:
@@ -257,7 +245,7 @@ def benchmark(seconds: float = 20.0, delay: float = 0.4) -> dict:
     samples = [s for _, s in run.events]
     j = 0
     while not est.aligned:  # alignment (collecting rest data) is not what is measured
-        feed(est, samples[j])
+        est.add(samples[j])
         j += 1
     t_start = est.state().t
     clock = time.perf_counter
@@ -266,7 +254,7 @@ def benchmark(seconds: float = 20.0, delay: float = 0.4) -> dict:
     wall0 = clock()
     for s in samples[j:]:
         c0 = clock()
-        feed(est, s)
+        est.add(s)
         kind = type(s)
         if kind in cost:
             cost[kind] += clock() - c0

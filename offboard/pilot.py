@@ -1,6 +1,6 @@
 """The Pilot: estimator + controller + thrust model behind one call per control tick.
 
-Measurements go in (``add_*``, forwarded to the estimator), a ``PilotCommand`` comes out:
+Measurements go in (``add``, forwarded to the estimator), a ``PilotCommand`` comes out:
 body rates, the FC's normalised thrust and the angular-acceleration feed-forward. The
 service and the lockstep experiments drive the same object.
 
@@ -67,17 +67,9 @@ class Pilot:
         self.controller.reset()
         self._fallback.reset()
 
-    def add_imu(self, sample) -> None:
-        self.estimator.add_imu(sample)
-
-    def add_gnss(self, fix) -> str:
-        return self.estimator.add_gnss(fix)
-
-    def add_mag(self, sample) -> str:
-        return self.estimator.add_mag(sample)
-
-    def add_attitude(self, sample) -> str:
-        return self.estimator.add_attitude(sample)
+    def add(self, sample) -> str | None:
+        """A measurement for the estimator (``Estimator.add``)."""
+        return self.estimator.add(sample)
 
     def estimate(self, t: float) -> NavState | None:
         return None if self.estimator is None else self.estimator.state_at(t)

@@ -80,15 +80,7 @@ def _truth_nav(vehicle: SimVehicle) -> NavState:
 
 def _deliver(sink, arrival: float, m, latency: dict[type, float]) -> None:
     """Hand a measurement to ``sink`` (an Estimator or a Pilot) stamped as a link would."""
-    m = dataclasses.replace(m, t=arrival - latency.get(type(m), 0.0))
-    if isinstance(m, ImuSample):
-        sink.add_imu(m)
-    elif isinstance(m, GnssFix):
-        sink.add_gnss(m)
-    elif isinstance(m, MagSample):
-        sink.add_mag(m)
-    elif isinstance(m, AttitudeSample):
-        sink.add_attitude(m)
+    sink.add(dataclasses.replace(m, t=arrival - latency.get(type(m), 0.0)))
 
 
 def _nees(est: NavState, truth: NavState) -> float:

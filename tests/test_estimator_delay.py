@@ -44,11 +44,11 @@ def test_delayed_fusion_equals_fusion_in_validity_order(run):
     events = [(a, s) for a, s in run.events if s.t > t0]
     probes = []
     for _, s in events:
-        syn.feed(delayed, s)
+        delayed.add(s)
         if isinstance(s, GnssFix):
             probes.append(s.t)
     for s in _validity_order(events):
-        syn.feed(ordered, s)
+        ordered.add(s)
     a, b = delayed.state(), ordered.state()
     assert a.t == b.t
     for name in ("p", "v", "q", "gyro_bias", "accel_bias"):
@@ -67,7 +67,7 @@ def test_zero_delay_is_the_plain_filter(run):
     spec = replace(SPEC, gnss_latency=0.0, mag_latency=0.0)
     est = Estimator(EstimatorConfig())
     for _, s in syn.generate(spec).events:
-        syn.feed(est, s)
+        est.add(s)
     assert est.health()["replayed_steps"] == 0
     assert est.health()["gnss"]["accepted"] > 30
 
@@ -76,7 +76,7 @@ def test_history_is_bounded_and_old_data_dropped(run):
     est = Estimator(CONFIG)
     assert CONFIG.history_capacity == int(np.ceil((0.4 + 0.1) * 400)) + 1
     for _, s in run.events:
-        syn.feed(est, s)
+        est.add(s)
     h = est.health()
     assert h["history_nodes"] == h["history_capacity"] == CONFIG.history_capacity
     now = est.state().t

@@ -28,7 +28,7 @@ def test_alignment_from_rest_data(run):
     est = Estimator(_config(run))
     assert not est.aligned and est.state() is None and est.state_at(0.5) is None
     for _, s in run.events:
-        syn.feed(est, s)
+        est.add(s)
         if est.aligned:
             break
     s = est.state()
@@ -44,7 +44,7 @@ def test_alignment_from_rest_data(run):
 def test_state_at_interpolates_and_extrapolates(run):
     est = Estimator(_config(run))
     for _, s in run.events:
-        syn.feed(est, s)
+        est.add(s)
     now = est.state()
     a, b = est.state_at(now.t - 0.0025), est.state_at(now.t - 0.00125)
     mid_truth = run.p[-1] - run.v[-1] * 0.00125
@@ -59,7 +59,7 @@ def test_state_at_interpolates_and_extrapolates(run):
 def test_thread_safe_concurrent_readers(run):
     reference = Estimator(_config(run))
     for _, s in run.events:
-        syn.feed(reference, s)
+        reference.add(s)
     est = Estimator(_config(run))
     errors, done = [], threading.Event()
 
@@ -77,7 +77,7 @@ def test_thread_safe_concurrent_readers(run):
     for t in threads:
         t.start()
     for _, s in run.events:
-        syn.feed(est, s)
+        est.add(s)
     done.set()
     for t in threads:
         t.join()
@@ -112,3 +112,9 @@ def test_benchmark_reports_the_keys():
     r = estimator.benchmark(seconds=3.0, delay=0.4)
     assert set(r) >= {"ekf_realtime_factor", "ekf_us_per_imu", "ekf_us_per_delayed_update"}
     assert r["ekf_realtime_factor"] > 5 and r["ekf_us_per_delayed_update"] > r["ekf_us_per_imu"]
+
+
+def test_add_dispatches_on_type_and_refuses_anything_else():
+    est = Estimator()
+    with pytest.raises(TypeError, match="not a measurement"):
+        est.add(object())
