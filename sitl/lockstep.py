@@ -206,4 +206,7 @@ def flight_metrics(log: FlightLog, trajectory: Trajectory) -> dict:
     )
     out.update({f"ref_{k}": v for k, v in trajectory_statistics(trajectory).items()})
     out["wall_s"] = float(log.wall_s)
+    # What the closed loop costs: simulated seconds (pre-roll included) per wall second.
+    out["sim_s"] = float(log.t[-1])
+    out["closed_loop_realtime_factor"] = float(log.t[-1] / log.wall_s) if log.wall_s > 0 else None
     return out
