@@ -98,15 +98,15 @@ class Aligner:
         mean = w.mean(axis=0)
         # A noisier IMU than the configured limits assume still rests: never demand less
         # spread than 1.5x the per-sample white noise of the filter's own IMU model (the
-        # spread of a 0.5 s window of white noise is within a few % of σ), nor a window mean
-        # closer than 4 standard errors of that noise.
+        # spread of a 0.5 s window of white noise is within a few % of σ). The mean-rate
+        # limit stays: widening it would let a slow turn in as a gyro bias its prior cannot
+        # cover (measured: the filter then diverges on the race at 13 deg/s gyro noise).
         rate = (len(self._t) - 1) / (self._t[-1] - self._t[0])
         sigma = np.array([self.noise.gyro_noise, self.noise.accel_noise]) * math.sqrt(rate)
         spread = np.maximum([c.rest_gyro_std_rad_s, c.rest_accel_std_m_s2], 1.5 * sigma)
-        gyro_mean, accel_mean = np.maximum([c.rest_gyro_rad_s, c.rest_accel_m_s2], 4.0 * sigma * math.sqrt(3.0 / len(w)))
         return bool(np.all(w.std(axis=0) <= np.repeat(spread, 3))
-                    and np.linalg.norm(mean[:3]) <= gyro_mean
-                    and abs(np.linalg.norm(mean[3:]) - GRAVITY) <= accel_mean)
+                    and np.linalg.norm(mean[:3]) <= c.rest_gyro_rad_s
+                    and abs(np.linalg.norm(mean[3:]) - GRAVITY) <= c.rest_accel_m_s2)
 
     def add_fix(self, fix: GnssFix) -> None:
         if gnss.sigma(fix, self.noise) is not None:
