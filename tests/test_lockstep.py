@@ -113,3 +113,14 @@ def test_solver_failures_are_flown_on_the_fallback_and_counted():
     assert m["completed"] and m["controller_fallbacks"] >= 50
     assert log.pilot_counters["solver_failure"] == 50
     assert m["tracking_position_rmse_m"] < 0.05
+
+
+def test_race_3_on_the_ekf_survives_a_heavier_vehicle_than_configured():
+    s = load_settings(world_overrides=["mass=0.935"])  # the world is 10 % heavier than the model
+    sim = replace(s.sim, gnss=replace(s.sim.gnss, latency=0.4))
+    s = replace(s, sim=sim, estimator=replace(s.estimator, gnss_latency_s=0.4))
+    race = make_trajectory("race", 3)
+    log = fly(race, sim, make_pilot("mpc", s), estimator_latency={GnssFix: 0.4},
+              state_source="ekf", config=LockstepConfig(keep_measurements=False))
+    m = flight_metrics(log, race)
+    assert m["completed"] and m["tracking_position_rmse_m"] < 0.05
