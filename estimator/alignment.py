@@ -98,14 +98,15 @@ class Aligner:
         mean = w.mean(axis=0)
         # A noisier IMU than the configured limits assume still rests: never demand less
         # spread than 1.5x the per-sample white noise of the filter's own IMU model (the
-        # spread of a 0.5 s window of white noise is within a few % of σ). The mean-rate
-        # limit stays: widening it would let a slow turn in as a gyro bias its prior cannot
-        # cover (measured: the filter then diverges on the race at 13 deg/s gyro noise).
+        # spread of a 0.5 s window of white noise is within a few % of σ).
         rate = (len(self._t) - 1) / (self._t[-1] - self._t[0])
         sigma = np.array([self.noise.gyro_noise, self.noise.accel_noise]) * math.sqrt(rate)
         spread = np.maximum([c.rest_gyro_std_rad_s, c.rest_accel_std_m_s2], 1.5 * sigma)
+        # The mean rate is taken as gyro bias with the prior widened by its standard error
+        # (see solve), so the rest limit may widen by as much, not more.
+        mean_rate = max(c.rest_gyro_rad_s, 4.0 * sigma[0] * math.sqrt(3.0 / len(w)))
         return bool(np.all(w.std(axis=0) <= np.repeat(spread, 3))
-                    and np.linalg.norm(mean[:3]) <= c.rest_gyro_rad_s
+                    and np.linalg.norm(mean[:3]) <= mean_rate
                     and abs(np.linalg.norm(mean[3:]) - GRAVITY) <= c.rest_accel_m_s2)
 
     def add_fix(self, fix: GnssFix) -> None:
@@ -153,6 +154,8 @@ class Aligner:
         P[P_, P_] = np.diag(gnss.sigma(self._fix, self.noise) ** 2)
         P[TH, TH] = P_th
         P[V, V] = c.sigma_velocity ** 2 * np.eye(3)
-        P[BG, BG] = c.sigma_gyro_bias ** 2 * np.eye(3)
+        # The bias is the window's mean rate: its prior widens by the mean's own standard
+        # error, which dominates for a noisy gyro (0.05 rad/s at 1 rad/s per sample).
+        P[BG, BG] = (c.sigma_gyro_bias ** 2 + n.gyro_noise ** 2 / (dt * len(w))) * np.eye(3)
         P[BA, BA] = c.sigma_accel_bias ** 2 * np.eye(3)
         return t, x, P
