@@ -23,7 +23,7 @@ from offboard.thrust_model import ThrustModel, identify_thrust
 from sitl import ImuConfig, SimConfig, calibration_dance, heading_errors, lockstep_speed, thrust_identification_flight
 from sitl.lockstep import LockstepConfig, flight_metrics, fly
 
-from .config import CONFIG_DIR, ConfigError, apply_overrides, build, load_toml, merge
+from .config import CONFIG_DIR, apply_overrides, build, load_toml, merge
 
 DEFAULT_FILES = ("vehicle.toml", "sitl.toml", "estimator.toml", "controller.toml")
 

@@ -194,10 +194,10 @@ def test_warm_start_saves_iterations():
     fly(controller, traj, 0.5, x0)
     warm = controller.iterations[-10:]
     cold = []
+    fresh = MpcController(PARAMS, MpcConfig(max_iter=20, tol=1e-6))
     for k in range(10):
         t = 0.4 + 0.01 * k
         ref = traj.sample(t)
-        fresh = MpcController(PARAMS, MpcConfig(max_iter=20, tol=1e-6)) if k == 0 else fresh
         fresh.reset()
         fresh.update(t, NavState(t, ref.p[0] + [0.01, 0.0, 0.0], ref.v[0], ref.q[0]), traj)
         cold.append(fresh.iterations[-1])
