@@ -155,7 +155,7 @@ def fly(
         tau = t - t_start if t_start is not None else -config.preroll_s
         use_est = state_source == "ekf" and t_start is not None
         if use_est and est is None:
-            raise RuntimeError("estimator not aligned after the pre-roll; lengthen preroll_s")
+            raise RuntimeError("estimator not aligned within the pre-roll (max_preroll_s)")
         state = est if use_est else truth
         cmd = pilot.command(t, tau, state, trajectory)
         solve_log[k] = cmd.solve_ms
