@@ -5,6 +5,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from offboard import export_csv, trajectory_statistics
+
 from . import experiments, sweep
 from .config import ConfigError
 from .report import error_table, stats_table, to_json
@@ -131,9 +133,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "trajectory":
             traj = experiments.load_trajectory(args.name, args.mode)
-            stats = experiments.trajectory_stats(traj)
+            stats = trajectory_statistics(traj)
             if args.csv is not None:
-                experiments.export_trajectory(traj, args.csv, args.dt)
+                export_csv(traj, args.csv, dt=args.dt)
             if args.json:
                 print(to_json(stats))
             else:

@@ -18,7 +18,6 @@ from offboard import (
     GeometricConfig, GeometricController, LibraryConfig, MpcConfig, MpcController, Pilot, PilotConfig, VehicleParams,
     library,
 )
-from offboard.stats import trajectory_statistics
 from offboard.thrust_model import ThrustModel, identify_thrust
 from sitl import ImuConfig, SimConfig, calibration_dance, heading_errors, lockstep_speed, thrust_identification_flight
 from sitl.lockstep import LockstepConfig, flight_metrics, fly
@@ -78,24 +77,10 @@ def make_trajectory(name: str, mode: int = 1, **overrides):
 
 
 def load_trajectory(name: str, mode: int = 1):
-    if name.endswith(".csv") or Path(name).is_file():
-        from offboard.csvtraj import SampledTrajectory
-
-        path = Path(name)
-        if not path.is_file():
-            raise FileNotFoundError(f"no trajectory file {path}")
-        return SampledTrajectory.from_csv(path)
+    """A named trajectory of the library or an rpg-format CSV file."""
+    if name.endswith(".csv") and not Path(name).is_file():
+        raise FileNotFoundError(f"no trajectory file {name}")
     return make_trajectory(name, mode)
-
-
-def trajectory_stats(traj) -> dict:
-    return trajectory_statistics(traj)
-
-
-def export_trajectory(traj, path: Path, dt: float) -> None:
-    from offboard.csvtraj import export_csv
-
-    export_csv(traj, path, dt=dt)
 
 
 def _settings_for(args) -> ExperimentSettings:

@@ -124,3 +124,13 @@ def test_race_3_on_the_ekf_survives_a_heavier_vehicle_than_configured():
               state_source="ekf", config=LockstepConfig(keep_measurements=False))
     m = flight_metrics(log, race)
     assert m["completed"] and m["tracking_position_rmse_m"] < 0.05
+
+
+def test_cli_takes_a_csv_trajectory_it_exported(tmp_path, capsys):
+    out = tmp_path / "circle.csv"
+    assert main(["trajectory", "circle", "--mode", "1", "--csv", str(out), "--json"]) == 0
+    original = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert main(["trajectory", str(out), "--json"]) == 0
+    loaded = json.loads(capsys.readouterr().out)
+    assert loaded["max_velocity_mps"] == pytest.approx(original["max_velocity_mps"], rel=0.01)
+    assert main(["trajectory", str(tmp_path / "missing.csv")]) == 2
