@@ -129,29 +129,32 @@ def make_pilot(controller: str, settings: ExperimentSettings, with_estimator: bo
                  PilotConfig(solve_budget_ms=None, fallback=settings.geometric))
 
 
-def _run(args, settings: ExperimentSettings, state_source: str, with_estimator: bool, plot_tracking: bool = True):
-    traj = load_trajectory(args.trajectory, args.mode)
-    log = fly(
-        traj, settings.sim, make_pilot(getattr(args, "controller", "geometric"), settings, with_estimator),
+def _fly(traj, settings: ExperimentSettings, controller: str, state_source: str, with_estimator: bool, seed: int):
+    return fly(
+        traj, settings.sim, make_pilot(controller, settings, with_estimator),
         estimator_latency=_estimator_latency(settings), state_source=state_source,
-        seed=args.seed, config=settings.lockstep,
+        seed=seed, config=settings.lockstep,
     )
+
+
+def _plot(args, log, traj, estimation: bool, tracking: bool) -> None:
     if args.plot is not None:
         from .plots import write_plots
 
-        write_plots(log, traj, args.plot, estimation=with_estimator, tracking=plot_tracking)
-    return log, traj
+        write_plots(log, traj, args.plot, estimation=estimation, tracking=tracking)
 
 
 def run_fly(args) -> tuple[dict, dict | None]:
     settings = _settings_for(args)
-    log, traj = _run(args, settings, args.state, with_estimator=args.state == "ekf")
+    traj = load_trajectory(args.trajectory, args.mode)
+    ekf = args.state == "ekf"
+    log = _fly(traj, settings, args.controller, args.state, with_estimator=ekf, seed=args.seed)
+    _plot(args, log, traj, estimation=ekf, tracking=True)
     result = flight_metrics(log, traj)
     result["estimator_health"] = log.estimator_health
     benchmark = None
-    if args.compare and args.state == "ekf":
-        blog, _ = _run(args, settings, "truth", with_estimator=False)
-        benchmark = flight_metrics(blog, traj)
+    if args.compare and ekf:
+        benchmark = flight_metrics(_fly(traj, settings, args.controller, "truth", False, args.seed), traj)
         result.update({f"benchmark_{k}": v for k, v in benchmark.items() if k.startswith("tracking_")})
     return result, benchmark
 
@@ -159,23 +162,21 @@ def run_fly(args) -> tuple[dict, dict | None]:
 def run_estimate(args) -> dict:
     """Thesis 5.4: the geometric baseline flies on truth; the estimator runs alongside."""
     settings = _settings_for(args)
-    args.controller = "geometric"
-    log, traj = _run(args, settings, "truth", with_estimator=True, plot_tracking=False)
+    traj = load_trajectory(args.trajectory, args.mode)
+    log = _fly(traj, settings, "geometric", "truth", with_estimator=True, seed=args.seed)
+    _plot(args, log, traj, estimation=True, tracking=False)
     m = flight_metrics(log, traj)
     out = {k: v for k, v in m.items() if k.startswith("estimation_")}
     out.update({"completed": m["completed"], "crashed": m["crashed"], "wall_s": m["wall_s"]})
-    out["estimator_health"] = log.estimator_health
-    health = log.estimator_health
+    health = out["estimator_health"] = log.estimator_health
     for kind in ("gnss", "gnss_velocity", "mag", "attitude"):
         if kind in health:
             out[f"{kind}_nis_mean_per_dof"] = health[kind]["nis_mean_per_dof"]
             out[f"{kind}_rejected"] = health[kind]["rejected"]
     if args.compare and args.delay > 0.0 and not args.no_compensation:
         # What compensation buys: the same flight with the estimator told "no latency".
-        args.no_compensation = True
-        ulog, _ = _run(args, _settings_for(args), "truth", with_estimator=True, plot_tracking=False)
-        args.no_compensation = False
-        um = flight_metrics(ulog, traj)
+        blind = dataclasses.replace(settings, estimator=dataclasses.replace(settings.estimator, gnss_latency_s=0.0))
+        um = flight_metrics(_fly(traj, blind, "geometric", "truth", True, args.seed), traj)
         out.update({f"uncompensated_{k[len('estimation_'):]}": v for k, v in um.items() if k.startswith("estimation_")})
     return out
 
