@@ -15,9 +15,13 @@ the same port and survive split reads and line noise like GNSS sentences do.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+
 import numpy as np
 
-from .nmea import encode_sentence
+from estimator.measurements import MagSample
+
+from .nmea import NmeaFramer, encode_sentence, sentence_type
 
 MAG_ADDRESS = "PCMAG"
 SEQ_MODULO = 65536
@@ -27,3 +31,82 @@ def encode_mag_line(field_sensor: np.ndarray, seq: int) -> bytes:
     """``$PCMAG,seq,x,y,z*hh\\r\\n`` for a field (3,) in sensor axes and native unit."""
     x, y, z = (float(v) for v in field_sensor)
     return encode_sentence(f"{MAG_ADDRESS},{int(seq) % SEQ_MODULO},{x:.6f},{y:.6f},{z:.6f}")
+
+
+AXES = ("x", "-x", "y", "-y", "z", "-z")
+"""Accepted entries of ``MagDecoderConfig.axes``."""
+
+
+@dataclass(frozen=True)
+class MagDecoderConfig:
+    """``$PCMAG`` lines → ``MagSample`` in body FLU.
+
+    ``axes[i]`` names the sensor axis (with sign) that points along body axis i (forward,
+    left, up): a chip mounted with x forward, y right, z down is ``("x", "-y", "-z")``.
+    ``scale`` multiplies the sensor's unit into the unit the estimator is configured for.
+    ``latency_s``: line arrival minus the sample's time of validity.
+    """
+
+    axes: tuple[str, str, str] = field(default=("x", "y", "z"), metadata={"choices": AXES})
+    scale: float = field(default=1.0, metadata={"range": (1e-12, 1e12), "unit": "body unit per sensor unit"})
+    latency_s: float = field(default=0.0, metadata={"range": (0.0, 1.0), "unit": "s"})
+
+    def __post_init__(self) -> None:
+        if len(self.axes) != 3 or any(a not in AXES for a in self.axes):
+            raise ValueError(f"mag axes must be three of {', '.join(AXES)}, got {self.axes!r}")
+        if sorted(a[-1] for a in self.axes) != ["x", "y", "z"]:
+            raise ValueError(f"mag axes must use each sensor axis once, got {self.axes!r}")
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """Sensor → body rotation (3, 3), scale included: ``field_body = matrix @ field_sensor``."""
+        m = np.zeros((3, 3))
+        for body_axis, name in enumerate(self.axes):
+            m[body_axis, "xyz".index(name[-1])] = -self.scale if name.startswith("-") else self.scale
+        return m
+
+
+class MagDecoder:
+    """Magnetometer bytes → ``MagSample`` (``Decoder`` protocol).
+
+    ``t`` = arrival − ``latency_s``; field in body FLU (``config.matrix`` applied). Counters
+    (plus the framer's): ``samples``, ``parse_errors`` (wrong field count, non-numeric or
+    non-finite values), ``ignored`` (other sentences on the port), ``lost_lines`` (gaps in
+    ``seq``).
+    """
+
+    def __init__(self, config: MagDecoderConfig | None = None) -> None:
+        self.config = config or MagDecoderConfig()
+        self.framer = NmeaFramer()
+        self._matrix = self.config.matrix
+        self._last_seq: int | None = None
+        self._own = {"samples": 0, "parse_errors": 0, "ignored": 0, "lost_lines": 0}
+
+    @property
+    def counters(self) -> dict[str, int]:
+        return {**self.framer.counters, **self._own}
+
+    def decode(self, t: float, data: bytes) -> list[MagSample]:
+        out: list[MagSample] = []
+        for line in self.framer.feed(data):
+            if sentence_type(line) != MAG_ADDRESS:
+                self._own["ignored"] += 1
+                continue
+            fields = line[1:-3].split(",")[1:]
+            try:
+                if len(fields) != 4:
+                    raise ValueError(line)
+                seq = int(fields[0])
+                value = np.array([float(v) for v in fields[1:]])
+            except ValueError:
+                self._own["parse_errors"] += 1
+                continue
+            if not np.all(np.isfinite(value)) or not 0 <= seq < SEQ_MODULO:
+                self._own["parse_errors"] += 1
+                continue
+            if self._last_seq is not None:
+                self._own["lost_lines"] += (seq - self._last_seq - 1) % SEQ_MODULO
+            self._last_seq = seq
+            self._own["samples"] += 1
+            out.append(MagSample(t - self.config.latency_s, self._matrix @ value))
+        return out

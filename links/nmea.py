@@ -12,11 +12,15 @@ from __future__ import annotations
 
 import datetime as _dt
 import math
+import re
+from dataclasses import dataclass, field
 from functools import reduce
 
 import numpy as np
+import pynmea2
 
-from estimator.measurements import FixQuality
+from estimator.geodesy import LocalFrame
+from estimator.measurements import FixQuality, GnssFix
 
 KNOTS_PER_MPS = 3600.0 / 1852.0
 """Speed conversion: 1 knot = 1852 m/h."""
@@ -119,3 +123,344 @@ def encode_gnss_epoch(
         f"{talker}GST,{hms},{rms:.4f},{major:.4f},{minor:.4f},{orient:.1f},{sn:.4f},{se:.4f},{su:.4f}",
     )
     return b"".join(encode_sentence(b) for b in bodies)
+
+
+_BODY_RUN = re.compile(rb"[\x20-\x23\x25-\x29\x2b-\x7e]*")
+"""Characters allowed between ``$`` and ``*``: printable ASCII except ``$`` and ``*``."""
+_HEX = frozenset(b"0123456789ABCDEFabcdef")
+_LINE_ENDS = (b"\r", b"\n")
+
+
+class NmeaFramer:
+    """``$body*hh`` sentences out of an arbitrary byte stream.
+
+    The stream may carry binary frames (UBX ``B5 62``, RTCM3 ``D3``), ``#`` comments and line
+    noise between sentences: everything outside a sentence is dropped and counted in
+    ``dropped_bytes`` (line ends excepted, so the count does not depend on where reads
+    split). A sentence is the longest run of printable characters after ``$`` up to
+    ``*`` and two hex digits; the run is cut short by a non-printable byte or another
+    ``$`` (``unterminated``). Sentences whose body exceeds ``max_length`` characters are
+    dropped (``too_long``): NMEA 0183 allows 82 but real receivers exceed it (u-blox
+    ``PUBX,03`` is ~20 characters per tracked satellite), and the bound keeps the
+    buffer small whatever arrives. The output is the same however the stream is chunked.
+    """
+
+    def __init__(self, max_length: int = 1024) -> None:
+        self.max_length = max_length
+        self._buf = bytearray()
+        self.counters: dict[str, int] = {
+            "sentences": 0, "bad_checksum": 0, "dropped_bytes": 0, "too_long": 0, "unterminated": 0,
+        }
+
+    def _drop(self, start: int, end: int) -> None:
+        b = self._buf
+        self.counters["dropped_bytes"] += end - start - b.count(_LINE_ENDS[0], start, end) - b.count(
+            _LINE_ENDS[1], start, end
+        )
+
+    def feed(self, data: bytes) -> list[str]:
+        """Valid sentences completed by ``data``, in order, as ``$body*hh`` text."""
+        buf = self._buf
+        buf += data
+        out: list[str] = []
+        c = self.counters
+        i = 0
+        while True:
+            s = buf.find(b"$", i)
+            if s < 0:
+                self._drop(i, len(buf))
+                i = len(buf)
+                break
+            self._drop(i, s)
+            j = _BODY_RUN.match(buf, s + 1).end()
+            if j - s - 1 > self.max_length:
+                c["too_long"] += 1
+                self._drop(s, s + 1)
+                i = s + 1
+                continue
+            if j == len(buf) or (buf[j] == 0x2A and j + 3 > len(buf)):
+                i = s  # incomplete: wait for more bytes
+                break
+            if buf[j] != 0x2A or buf[j + 1] not in _HEX or buf[j + 2] not in _HEX:
+                c["unterminated"] += 1
+                self._drop(s, j)
+                i = j
+                continue
+            body = buf[s + 1 : j].decode("ascii")
+            if nmea_checksum(body) == buf[j + 1 : j + 3].decode("ascii").upper():
+                c["sentences"] += 1
+                out.append(f"${body}*{buf[j + 1 : j + 3].decode('ascii')}")
+            else:
+                c["bad_checksum"] += 1
+            i = j + 3
+        del buf[:i]
+        return out
+
+
+def sentence_type(sentence: str) -> str:
+    """Type of a ``$...`` sentence without its talker: ``GGA`` for ``$GNGGA,...``; the
+    whole address for proprietary sentences (``PUBX``, ``PCMAG``)."""
+    address = sentence[1:].split(",", 1)[0].split("*", 1)[0]
+    return address if address.startswith("P") else address[2:]
+
+
+@dataclass(frozen=True)
+class GnssDecoderConfig:
+    """How NMEA from one receiver becomes ``GnssFix``es.
+
+    ``latency_s``: arrival of the GGA minus the fix's time of validity (receiver
+    computation + output queue + serial transfer). ``origin_*``: a fixed local ENU origin
+    (all three, degrees and ellipsoidal metres) or None for the first accepted fix.
+    ``sigma_*_m``: (horizontal per axis, vertical) 1-σ of each solution type at HDOP 1,
+    used as HDOP × nominal when an epoch has neither GST nor ``PUBX,00``.
+    """
+
+    latency_s: float = field(default=0.0, metadata={"range": (0.0, 2.0), "unit": "s"})
+    origin_lat_deg: float | None = field(default=None, metadata={"range": (-90.0, 90.0), "unit": "deg"})
+    origin_lon_deg: float | None = field(default=None, metadata={"range": (-180.0, 180.0), "unit": "deg"})
+    origin_height_m: float | None = field(default=None, metadata={"range": (-1000.0, 20000.0), "unit": "m"})
+    min_fix_quality: int = field(default=int(FixQuality.SINGLE), metadata={"range": (1, 6)})
+    sigma_floor_m: float = field(default=0.005, metadata={"range": (0.0, 100.0), "unit": "m"})
+    velocity_sigma_mps: float = field(default=0.1, metadata={"range": (0.001, 100.0), "unit": "m/s"})
+    sigma_single_m: tuple[float, float] = field(
+        default=NOMINAL_SIGMA_M[FixQuality.SINGLE], metadata={"range": (0.0, 1000.0), "unit": "m"})
+    sigma_dgps_m: tuple[float, float] = field(
+        default=NOMINAL_SIGMA_M[FixQuality.DGPS], metadata={"range": (0.0, 1000.0), "unit": "m"})
+    sigma_pps_m: tuple[float, float] = field(
+        default=NOMINAL_SIGMA_M[FixQuality.PPS], metadata={"range": (0.0, 1000.0), "unit": "m"})
+    sigma_rtk_fixed_m: tuple[float, float] = field(
+        default=NOMINAL_SIGMA_M[FixQuality.RTK_FIXED], metadata={"range": (0.0, 1000.0), "unit": "m"})
+    sigma_rtk_float_m: tuple[float, float] = field(
+        default=NOMINAL_SIGMA_M[FixQuality.RTK_FLOAT], metadata={"range": (0.0, 1000.0), "unit": "m"})
+    sigma_dead_reckoning_m: tuple[float, float] = field(
+        default=NOMINAL_SIGMA_M[FixQuality.DEAD_RECKONING], metadata={"range": (0.0, 1000.0), "unit": "m"})
+    max_sentence_length: int = field(default=1024, metadata={"range": (82, 65536), "unit": "characters"})
+
+    def __post_init__(self) -> None:
+        origin = (self.origin_lat_deg, self.origin_lon_deg, self.origin_height_m)
+        if any(v is None for v in origin) and any(v is not None for v in origin):
+            raise ValueError("origin_lat_deg, origin_lon_deg and origin_height_m go together (all or none)")
+
+    @property
+    def origin(self) -> LocalFrame | None:
+        if self.origin_lat_deg is None:
+            return None
+        return LocalFrame.from_degrees(self.origin_lat_deg, self.origin_lon_deg, self.origin_height_m)
+
+    def nominal_sigma(self, quality: FixQuality) -> tuple[float, float]:
+        return getattr(self, f"sigma_{quality.name.lower()}_m")
+
+
+_FIX_TYPES = frozenset({"GGA", "RMC", "VTG", "GST", "PUBX"})
+"""Sentence types that contribute to a fix (``PUBX`` means ``PUBX,00``)."""
+
+
+def _seconds_of_day(hhmmss: str) -> float | None:
+    """UTC seconds of day of ``hhmmss[.ss...]``, parsed exactly (pynmea2 truncates to µs
+    through a float product); None when empty or malformed."""
+    if len(hhmmss) < 6 or not hhmmss[:6].isdigit():
+        return None
+    try:
+        return int(hhmmss[0:2]) * 3600 + int(hhmmss[2:4]) * 60 + float(hhmmss[4:])
+    except ValueError:
+        return None
+
+
+def _number(text: str) -> float | None:
+    try:
+        return float(text) if text else None
+    except ValueError:
+        return None
+
+
+@dataclass
+class _Epoch:
+    """The fix-contributing sentences of one receiver epoch (one UTC time)."""
+
+    tod: float
+    sentences: dict[str, pynmea2.NMEASentence] = field(default_factory=dict)
+    t: float | None = None
+    emitted: bool = False
+
+
+class GnssDecoder:
+    """NMEA bytes → one ``GnssFix`` per receiver epoch (``Decoder`` protocol).
+
+    Talker-agnostic (GP/GN/GL/GA/GB...). An epoch is the set of GGA, RMC, GST and
+    ``PUBX,00`` with one UTC time, plus the VTG (which has no time) that arrives while the
+    epoch is open. ``t`` is the GGA's arrival minus ``latency_s``.
+
+    When to emit: receivers send an epoch as a burst (u-blox: RMC, VTG, GGA, GSA, GSV, GLL,
+    GST, ZDA; Trimble: GGA, RMC; the simulator: GGA, RMC, VTG, GST), so GST and RMC may
+    follow the GGA. The decoder learns which fix types the receiver sends per epoch (the set
+    seen in the previous epoch) and emits the epoch as soon as its GGA and all of those are
+    in: still inside the same burst (for the u-blox capture, 20-40 GSV/GSA/GLL lines ≈ 1.4 kB
+    after the GGA — 0.12 s at 115200 Bd, against 1 s for the next epoch), and immediately at
+    the last sentence for GGA-only or GGA+RMC receivers. The first epoch, and any epoch that
+    misses an expected sentence, is emitted when the next epoch's first timed sentence
+    arrives. A fix-contributing sentence arriving after its epoch was emitted is counted
+    (``late_sentences``) and teaches the set for the next epoch.
+
+    σ: GST (E from σlon, N from σlat, U from σalt), else ``PUBX,00`` hAcc/√2, hAcc/√2, vAcc,
+    else HDOP × the configured nominal σ of the fix quality; never below ``sigma_floor_m``.
+    Height = GGA MSL altitude + geoid separation. Velocity: VTG km/h + true course, else RMC
+    knots + course; None when speed or course is empty (receivers leave the course empty
+    when stationary). ``utc_time``: UNIX seconds from the RMC date (the last RMC date,
+    rolled over at midnight, when this epoch has none), None before any date.
+
+    Counters (plus the framer's): ``fixes``, ``invalid_fixes`` (quality 0/unknown or no
+    position), ``below_min_quality``, ``parse_errors``, ``ignored`` (types that do not
+    make fixes: GSA, GSV, ZDA, other proprietary ...), ``late_sentences``,
+    ``epochs_without_gga``.
+    """
+
+    def __init__(self, config: GnssDecoderConfig | None = None) -> None:
+        self.config = config or GnssDecoderConfig()
+        self.framer = NmeaFramer(self.config.max_sentence_length)
+        self.frame: LocalFrame | None = self.config.origin
+        """The local ENU origin: the configured one, else that of the first accepted fix."""
+        self._own = {k: 0 for k in (
+            "fixes", "invalid_fixes", "below_min_quality", "parse_errors", "ignored", "late_sentences",
+            "epochs_without_gga",
+        )}
+        self._epoch: _Epoch | None = None
+        self._expected: frozenset[str] | None = None
+        self._seen: set[str] = set()
+        self._date: _dt.date | None = None
+        self._last_tod = 0.0
+
+    @property
+    def counters(self) -> dict[str, int]:
+        return {**self.framer.counters, **self._own}
+
+    def decode(self, t: float, data: bytes) -> list[GnssFix]:
+        out: list[GnssFix] = []
+        for line in self.framer.feed(data):
+            kind = sentence_type(line)
+            if kind not in _FIX_TYPES:
+                self._own["ignored"] += 1
+                continue
+            try:
+                msg = pynmea2.parse(line[1:-3])
+            except pynmea2.ParseError:
+                self._own["parse_errors"] += 1
+                continue
+            if kind == "PUBX" and msg.data[1:2] != ["00"]:
+                self._own["ignored"] += 1
+                continue
+            self._add(t, kind, msg, out)
+        return out
+
+    def _add(self, t: float, kind: str, msg: pynmea2.NMEASentence, out: list[GnssFix]) -> None:
+        epoch = self._epoch
+        if kind != "VTG":
+            tod = _seconds_of_day(msg.data[2] if kind == "PUBX" else msg.data[0])
+            if tod is None:
+                self._own["invalid_fixes" if kind == "GGA" else "parse_errors"] += 1
+                return
+            if epoch is None or round(tod, 3) != round(epoch.tod, 3):
+                self._close(out)
+                epoch = self._epoch = _Epoch(tod)
+        if epoch is None:
+            self._own["ignored"] += 1  # a VTG before any timed sentence has no epoch
+            return
+        self._seen.add(kind)
+        if epoch.emitted:
+            self._own["late_sentences"] += 1
+            return
+        epoch.sentences[kind] = msg
+        if kind == "GGA":
+            epoch.t = t - self.config.latency_s
+        if "GGA" in epoch.sentences and self._expected is not None and self._expected <= epoch.sentences.keys():
+            self._emit(epoch, out)
+
+    def _close(self, out: list[GnssFix]) -> None:
+        """The open epoch ends (a new UTC time arrived): emit it if still pending."""
+        epoch = self._epoch
+        if epoch is None:
+            return
+        if not epoch.emitted:
+            if "GGA" in epoch.sentences:
+                self._emit(epoch, out)
+            else:
+                self._own["epochs_without_gga"] += 1
+        self._expected = frozenset(self._seen)
+        self._seen = set()
+
+    def _emit(self, epoch: _Epoch, out: list[GnssFix]) -> None:
+        epoch.emitted = True
+        fix = self._fix(epoch)
+        if fix is not None:
+            self._own["fixes"] += 1
+            out.append(fix)
+
+    def _fix(self, epoch: _Epoch) -> GnssFix | None:
+        c = self.config
+        s = epoch.sentences
+        gga = s["GGA"]
+        rmc = s.get("RMC")
+        if rmc is not None and rmc.datestamp is not None and not isinstance(rmc.datestamp, str):
+            self._date = rmc.datestamp
+        elif self._date is not None and epoch.tod < self._last_tod - 43200.0:
+            self._date += _dt.timedelta(days=1)
+        self._last_tod = epoch.tod
+        quality_code = gga.gps_qual
+        if not isinstance(quality_code, int) or quality_code not in FixQuality._value2member_map_:
+            quality_code = 0
+        quality = FixQuality(quality_code)
+        altitude = _number(gga.data[8])
+        if quality == FixQuality.INVALID or not gga.lat or not gga.lon or altitude is None:
+            self._own["invalid_fixes"] += 1
+            return None
+        if quality < c.min_fix_quality:
+            self._own["below_min_quality"] += 1
+            return None
+        try:
+            lat, lon = math.radians(gga.latitude), math.radians(gga.longitude)
+        except ValueError:
+            self._own["parse_errors"] += 1
+            return None
+        lla = np.array([lat, lon, altitude + (_number(gga.data[10]) or 0.0)])
+        if self.frame is None:
+            self.frame = LocalFrame(float(lla[0]), float(lla[1]), float(lla[2]))
+        return GnssFix(
+            t=epoch.t,
+            position=self.frame.to_enu(lla),
+            sigma=np.maximum(self._sigma(s, quality), c.sigma_floor_m),
+            fix_quality=quality,
+            velocity=self._velocity(s),
+            velocity_sigma=c.velocity_sigma_mps,
+            lla=lla,
+            satellites=int(_number(gga.data[6]) or 0),
+            utc_time=None if self._date is None else (self._date - _UNIX_EPOCH).days * 86400.0 + epoch.tod,
+        )
+
+    def _sigma(self, s: dict[str, pynmea2.NMEASentence], quality: FixQuality) -> np.ndarray:
+        gst = s.get("GST")
+        if gst is not None:
+            lat_s, lon_s, alt_s = (_number(v) for v in gst.data[5:8])
+            if None not in (lat_s, lon_s, alt_s):
+                return np.array([lon_s, lat_s, alt_s])
+        pubx = s.get("PUBX")
+        if pubx is not None:
+            h_acc, v_acc = _number(pubx.h_acc), _number(pubx.v_acc)
+            if h_acc is not None and v_acc is not None:
+                return np.array([h_acc / math.sqrt(2.0), h_acc / math.sqrt(2.0), v_acc])
+        hdop = _number(s["GGA"].data[7]) or 1.0
+        h, v = self.config.nominal_sigma(quality)
+        return hdop * np.array([h, h, v])
+
+    @staticmethod
+    def _velocity(s: dict[str, pynmea2.NMEASentence]) -> np.ndarray | None:
+        speed = course = None
+        vtg, rmc = s.get("VTG"), s.get("RMC")
+        if vtg is not None:
+            kmh, course = _number(vtg.data[6]), _number(vtg.data[0])
+            speed = None if kmh is None else kmh / 3.6
+        if (speed is None or course is None) and rmc is not None:
+            knots, course = _number(rmc.data[6]), _number(rmc.data[7])
+            speed = None if knots is None else knots / KNOTS_PER_MPS
+        if speed is None or course is None:
+            return None
+        c = math.radians(course)
+        return np.array([speed * math.sin(c), speed * math.cos(c)])
