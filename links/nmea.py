@@ -255,7 +255,7 @@ _FIX_TYPES = frozenset({"GGA", "RMC", "VTG", "GST", "PUBX"})
 """Sentence types that contribute to a fix (``PUBX`` means ``PUBX,00``)."""
 
 
-def _seconds_of_day(hhmmss: str) -> float | None:
+def seconds_of_day(hhmmss: str) -> float | None:
     """UTC seconds of day of ``hhmmss[.ss...]``, parsed exactly (pynmea2 truncates to µs
     through a float product); None when empty or malformed."""
     if len(hhmmss) < 6 or not hhmmss[:6].isdigit():
@@ -294,9 +294,12 @@ class GnssDecoder:
     GST, ZDA; Trimble: GGA, RMC; the simulator: GGA, RMC, VTG, GST), so GST and RMC may
     follow the GGA. The decoder learns which fix types the receiver sends per epoch (the set
     seen in the previous epoch) and emits the epoch as soon as its GGA and all of those are
-    in: still inside the same burst (for the u-blox capture, 20-40 GSV/GSA/GLL lines ≈ 1.4 kB
-    after the GGA — 0.12 s at 115200 Bd, against 1 s for the next epoch), and immediately at
-    the last sentence for GGA-only or GGA+RMC receivers. The first epoch, and any epoch that
+    in: still inside the same burst — measured over the real captures, 1.75 kB after the GGA
+    for the F9P and 1.4 kB for the F9R (the GSA/GSV/GLL lines before GST: 0.15 / 0.12 s at
+    115200 Bd, against 1 s for the next epoch; turn GSV off to shorten it), 89 B (the RMC)
+    for the Trimble, nothing for GGA-only receivers. Emitting at the GGA with the previous
+    epoch's GST would save that but pair a fix with another epoch's σ and miss a velocity
+    sent after the GGA (Trimble). The first epoch, and any epoch that
     misses an expected sentence, is emitted when the next epoch's first timed sentence
     arrives. A fix-contributing sentence arriving after its epoch was emitted is counted
     (``late_sentences``) and teaches the set for the next epoch.
@@ -304,9 +307,10 @@ class GnssDecoder:
     σ: GST (E from σlon, N from σlat, U from σalt), else ``PUBX,00`` hAcc/√2, hAcc/√2, vAcc,
     else HDOP × the configured nominal σ of the fix quality; never below ``sigma_floor_m``.
     Height = GGA MSL altitude + geoid separation. Velocity: VTG km/h + true course, else RMC
-    knots + course; None when speed or course is empty (receivers leave the course empty
-    when stationary). ``utc_time``: UNIX seconds from the RMC date (the last RMC date,
-    rolled over at midnight, when this epoch has none), None before any date.
+    knots + course; (0, 0) with σ = max(``velocity_sigma_mps``, speed) when the course
+    is empty (receivers drop it below a speed threshold); None without a speed.
+    ``utc_time``: UNIX seconds from the RMC date (the last RMC date, rolled over at
+    midnight, when this epoch has none), None before any date.
 
     Counters (plus the framer's): ``fixes``, ``invalid_fixes`` (quality 0/unknown or no
     position), ``below_min_quality``, ``parse_errors``, ``ignored`` (types that do not
@@ -354,7 +358,7 @@ class GnssDecoder:
     def _add(self, t: float, kind: str, msg: pynmea2.NMEASentence, out: list[GnssFix]) -> None:
         epoch = self._epoch
         if kind != "VTG":
-            tod = _seconds_of_day(msg.data[2] if kind == "PUBX" else msg.data[0])
+            tod = seconds_of_day(msg.data[2] if kind == "PUBX" else msg.data[0])
             if tod is None:
                 self._own["invalid_fixes" if kind == "GGA" else "parse_errors"] += 1
                 return
@@ -423,13 +427,14 @@ class GnssDecoder:
         lla = np.array([lat, lon, altitude + (_number(gga.data[10]) or 0.0)])
         if self.frame is None:
             self.frame = LocalFrame(float(lla[0]), float(lla[1]), float(lla[2]))
+        velocity, velocity_sigma = self._velocity(s)
         return GnssFix(
             t=epoch.t,
             position=self.frame.to_enu(lla),
             sigma=np.maximum(self._sigma(s, quality), c.sigma_floor_m),
             fix_quality=quality,
-            velocity=self._velocity(s),
-            velocity_sigma=c.velocity_sigma_mps,
+            velocity=velocity,
+            velocity_sigma=velocity_sigma,
             lla=lla,
             satellites=int(_number(gga.data[6]) or 0),
             utc_time=None if self._date is None else (self._date - _UNIX_EPOCH).days * 86400.0 + epoch.tod,
@@ -450,8 +455,9 @@ class GnssDecoder:
         h, v = self.config.nominal_sigma(quality)
         return hdop * np.array([h, h, v])
 
-    @staticmethod
-    def _velocity(s: dict[str, pynmea2.NMEASentence]) -> np.ndarray | None:
+    def _velocity(self, s: dict[str, pynmea2.NMEASentence]) -> tuple[np.ndarray | None, float]:
+        """(ENU [east, north] m/s or None, its 1-σ per axis)."""
+        sigma = self.config.velocity_sigma_mps
         speed = course = None
         vtg, rmc = s.get("VTG"), s.get("RMC")
         if vtg is not None:
@@ -460,7 +466,11 @@ class GnssDecoder:
         if (speed is None or course is None) and rmc is not None:
             knots, course = _number(rmc.data[6]), _number(rmc.data[7])
             speed = None if knots is None else knots / KNOTS_PER_MPS
-        if speed is None or course is None:
-            return None
+        if speed is None:
+            return None, sigma
+        if course is None:
+            # Receivers drop the course below their speed threshold: standing still, to
+            # within the reported speed.
+            return np.zeros(2), max(sigma, speed)
         c = math.radians(course)
-        return np.array([speed * math.sin(c), speed * math.cos(c)])
+        return np.array([speed * math.sin(c), speed * math.cos(c)]), sigma
