@@ -128,7 +128,6 @@ def encode_gnss_epoch(
 _BODY_RUN = re.compile(rb"[\x20-\x23\x25-\x29\x2b-\x7e]*")
 """Characters allowed between ``$`` and ``*``: printable ASCII except ``$`` and ``*``."""
 _HEX = frozenset(b"0123456789ABCDEFabcdef")
-_LINE_ENDS = (b"\r", b"\n")
 
 
 class NmeaFramer:
@@ -138,8 +137,8 @@ class NmeaFramer:
     noise between sentences: everything outside a sentence is dropped and counted in
     ``dropped_bytes`` (line ends excepted, so the count does not depend on where reads
     split). A sentence is the longest run of printable characters after ``$`` up to
-    ``*`` and two hex digits; the run is cut short by a non-printable byte or another
-    ``$`` (``unterminated``). Sentences whose body exceeds ``max_length`` characters are
+    ``*`` and two hex digits; a run cut short by a non-printable byte or another ``$`` is
+    dropped (``unterminated``; so are sentences without a checksum). Sentences whose body exceeds ``max_length`` characters are
     dropped (``too_long``): NMEA 0183 allows 82 but real receivers exceed it (u-blox
     ``PUBX,03`` is ~20 characters per tracked satellite), and the bound keeps the
     buffer small whatever arrives. The output is the same however the stream is chunked.
@@ -154,9 +153,7 @@ class NmeaFramer:
 
     def _drop(self, start: int, end: int) -> None:
         b = self._buf
-        self.counters["dropped_bytes"] += end - start - b.count(_LINE_ENDS[0], start, end) - b.count(
-            _LINE_ENDS[1], start, end
-        )
+        self.counters["dropped_bytes"] += end - start - b.count(b"\r", start, end) - b.count(b"\n", start, end)
 
     def feed(self, data: bytes) -> list[str]:
         """Valid sentences completed by ``data``, in order, as ``$body*hh`` text."""
@@ -266,6 +263,11 @@ def seconds_of_day(hhmmss: str) -> float | None:
         return None
 
 
+def _field(msg: pynmea2.NMEASentence, index: int) -> str:
+    """Raw text of data field ``index`` ('' when the sentence is shorter)."""
+    return msg.data[index] if index < len(msg.data) else ""
+
+
 def _number(text: str) -> float | None:
     try:
         return float(text) if text else None
@@ -346,10 +348,10 @@ class GnssDecoder:
                 continue
             try:
                 msg = pynmea2.parse(line[1:-3])
-            except pynmea2.ParseError:
+            except (ValueError, IndexError):  # pynmea2.ParseError; IndexError: PUBX without an id
                 self._own["parse_errors"] += 1
                 continue
-            if kind == "PUBX" and msg.data[1:2] != ["00"]:
+            if kind == "PUBX" and _field(msg, 1) != "00":
                 self._own["ignored"] += 1
                 continue
             self._add(t, kind, msg, out)
@@ -358,7 +360,7 @@ class GnssDecoder:
     def _add(self, t: float, kind: str, msg: pynmea2.NMEASentence, out: list[GnssFix]) -> None:
         epoch = self._epoch
         if kind != "VTG":
-            tod = seconds_of_day(msg.data[2] if kind == "PUBX" else msg.data[0])
+            tod = seconds_of_day(_field(msg, 2 if kind == "PUBX" else 0))
             if tod is None:
                 self._own["invalid_fixes" if kind == "GGA" else "parse_errors"] += 1
                 return
@@ -408,11 +410,11 @@ class GnssDecoder:
         elif self._date is not None and epoch.tod < self._last_tod - 43200.0:
             self._date += _dt.timedelta(days=1)
         self._last_tod = epoch.tod
-        quality_code = gga.gps_qual
-        if not isinstance(quality_code, int) or quality_code not in FixQuality._value2member_map_:
-            quality_code = 0
-        quality = FixQuality(quality_code)
-        altitude = _number(gga.data[8])
+        try:
+            quality = FixQuality(int(_field(gga, 5)))
+        except ValueError:  # empty, or a code outside the table (7 manual, 8 simulator)
+            quality = FixQuality.INVALID
+        altitude = _number(_field(gga, 8))
         if quality == FixQuality.INVALID or not gga.lat or not gga.lon or altitude is None:
             self._own["invalid_fixes"] += 1
             return None
@@ -424,7 +426,7 @@ class GnssDecoder:
         except ValueError:
             self._own["parse_errors"] += 1
             return None
-        lla = np.array([lat, lon, altitude + (_number(gga.data[10]) or 0.0)])
+        lla = np.array([lat, lon, altitude + (_number(_field(gga, 10)) or 0.0)])
         if self.frame is None:
             self.frame = LocalFrame(float(lla[0]), float(lla[1]), float(lla[2]))
         velocity, velocity_sigma = self._velocity(s)
@@ -436,14 +438,14 @@ class GnssDecoder:
             velocity=velocity,
             velocity_sigma=velocity_sigma,
             lla=lla,
-            satellites=int(_number(gga.data[6]) or 0),
+            satellites=int(_number(_field(gga, 6)) or 0),
             utc_time=None if self._date is None else (self._date - _UNIX_EPOCH).days * 86400.0 + epoch.tod,
         )
 
     def _sigma(self, s: dict[str, pynmea2.NMEASentence], quality: FixQuality) -> np.ndarray:
         gst = s.get("GST")
         if gst is not None:
-            lat_s, lon_s, alt_s = (_number(v) for v in gst.data[5:8])
+            lat_s, lon_s, alt_s = (_number(_field(gst, i)) for i in (5, 6, 7))
             if None not in (lat_s, lon_s, alt_s):
                 return np.array([lon_s, lat_s, alt_s])
         pubx = s.get("PUBX")
@@ -451,7 +453,7 @@ class GnssDecoder:
             h_acc, v_acc = _number(pubx.h_acc), _number(pubx.v_acc)
             if h_acc is not None and v_acc is not None:
                 return np.array([h_acc / math.sqrt(2.0), h_acc / math.sqrt(2.0), v_acc])
-        hdop = _number(s["GGA"].data[7]) or 1.0
+        hdop = _number(_field(s["GGA"], 7)) or 1.0
         h, v = self.config.nominal_sigma(quality)
         return hdop * np.array([h, h, v])
 
@@ -461,10 +463,10 @@ class GnssDecoder:
         speed = course = None
         vtg, rmc = s.get("VTG"), s.get("RMC")
         if vtg is not None:
-            kmh, course = _number(vtg.data[6]), _number(vtg.data[0])
+            kmh, course = _number(_field(vtg, 6)), _number(_field(vtg, 0))
             speed = None if kmh is None else kmh / 3.6
         if (speed is None or course is None) and rmc is not None:
-            knots, course = _number(rmc.data[6]), _number(rmc.data[7])
+            knots, course = _number(_field(rmc, 6)), _number(_field(rmc, 7))
             speed = None if knots is None else knots / KNOTS_PER_MPS
         if speed is None:
             return None, sigma

@@ -331,12 +331,14 @@ def test_parse_errors_are_counted():
     decoder = GnssDecoder()
     bad = [encode_sentence("GNGGA,12x456.00,4552.6,S,17030.0,E,1,12,0.64,14.2,M,1.8,M,,"),
            encode_sentence("GNGGA,123456.00,45x52.6,S,17030.0,E,1,12,0.64,14.2,M,1.8,M,,"),
-           encode_sentence("GNGSV,1,1,00"), encode_sentence("GNRMC,999")]
+           encode_sentence("GNGSV,1,1,00"), encode_sentence("GNRMC,999"), encode_sentence("PUBX"),
+           encode_sentence("GNGGA,123456.50,4552.6,S"), encode_sentence("GPGGA,123456.70,4552.6,S,17030.0,E,8,12")]
     (fix,) = decoder.decode(0.0, b"".join(bad) + next_epoch_gga("123457.00"))
     assert math.degrees(fix.lla[0]) == pytest.approx(53.45066)  # only the good GGA
     c = decoder.counters
-    assert c["sentences"] == 5 and c["ignored"] == 1 and c["invalid_fixes"] == 1
-    assert c["parse_errors"] == 2  # bad latitude, RMC without a time
+    assert c["sentences"] == 8 and c["ignored"] == 1
+    assert c["invalid_fixes"] == 3  # no time, truncated, quality 8 (simulator mode)
+    assert c["parse_errors"] == 3  # bad latitude, RMC without a time, PUBX without an id
 
 
 def test_partial_origin_is_rejected():
