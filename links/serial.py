@@ -40,14 +40,15 @@ _PORT_ERRORS = (serial.SerialException, OSError, ValueError)
 class SerialConfig:
     """One serial port.
 
-    ``url``: a device path or any pyserial URL (``socket://host:port``, ``loop://``).
+    ``url``: a device path or any pyserial URL (``socket://host:port``, ``loop://``); the
+    default is the first USB CDC-ACM port (a u-blox receiver's USB), set it per device.
     ``read_timeout_s`` bounds how long the reader waits for a first byte before it checks
     that the device path still names the opened device (and how long ``stop`` takes).
     ``write_timeout_s`` bounds ``SerialLink.write``. ``exclusive``: lock the port so a second
     process cannot read it (POSIX devices).
     """
 
-    url: str
+    url: str = "/dev/ttyACM0"
     baudrate: int = field(default=115200, metadata={"range": (50, 12_000_000), "unit": "Bd"})
     reconnect_min_s: float = field(default=0.1, metadata={"range": (0.001, 60.0), "unit": "s"})
     reconnect_max_s: float = field(default=5.0, metadata={"range": (0.001, 600.0), "unit": "s"})
