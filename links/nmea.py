@@ -323,8 +323,8 @@ class GnssDecoder:
     def __init__(self, config: GnssDecoderConfig | None = None) -> None:
         self.config = config or GnssDecoderConfig()
         self.framer = NmeaFramer(self.config.max_sentence_length)
+        # The local ENU origin: the configured one, else that of the first accepted fix.
         self.frame: LocalFrame | None = self.config.origin
-        """The local ENU origin: the configured one, else that of the first accepted fix."""
         self._own = {k: 0 for k in (
             "fixes", "invalid_fixes", "below_min_quality", "parse_errors", "ignored", "late_sentences",
             "epochs_without_gga",
