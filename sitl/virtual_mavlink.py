@@ -1,0 +1,237 @@
+"""MAVLink plumbing of the virtual vehicle: PX4's custom-mode encoding, per-link stream
+tables, and a UDP endpoint that packs, batches and receives like a PX4 MAVLink instance.
+
+PX4 runs one MAVLink instance per link, each with its own stream rates (a "mode":
+``onboard`` for the companion, ``normal`` for a GCS) changed by ``SET_MESSAGE_INTERVAL``
+on that link only. In SITL each instance binds a local UDP port and sends to a fixed
+remote port until a peer speaks, then replies to that peer's address. ``MavlinkEndpoint``
+does the same. Messages due in one loop iteration are packed into datagrams of at most
+``MAX_DATAGRAM`` bytes (PX4 batches up to the MTU as well): one ``sendto`` per datagram
+instead of one per message.
+"""
+from __future__ import annotations
+
+import math
+import socket
+from dataclasses import dataclass, field
+from enum import IntEnum
+
+from pymavlink.dialects.v20 import common as mavlink
+
+MAX_DATAGRAM = 1400
+"""Bytes per datagram: below an Ethernet MTU, and within MAVSDK's 2 KiB receive buffer."""
+
+
+class Px4MainMode(IntEnum):
+    """PX4 ``custom_main_mode`` (px4_custom_mode.h)."""
+
+    MANUAL = 1
+    ALTCTL = 2
+    POSCTL = 3
+    AUTO = 4
+    ACRO = 5
+    OFFBOARD = 6
+    STABILIZED = 7
+
+
+class Px4AutoMode(IntEnum):
+    """PX4 ``custom_sub_mode`` of ``AUTO``."""
+
+    READY = 1
+    TAKEOFF = 2
+    LOITER = 3
+    MISSION = 4
+    RTL = 5
+    LAND = 6
+
+
+def px4_custom_mode(main: int, sub: int = 0) -> int:
+    """HEARTBEAT ``custom_mode`` of a PX4 main/sub mode: main in byte 2, sub in byte 3."""
+    return (int(main) << 16) | (int(sub) << 24)
+
+
+def px4_mode_of(custom_mode: int) -> tuple[int, int]:
+    """(main, sub) from a HEARTBEAT ``custom_mode``."""
+    return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+
+
+# Default stream rates (Hz) of PX4's onboard and normal MAVLink modes
+# (mavlink_main.cpp), restricted to the messages this vehicle produces. The normal
+# mode's 15 Hz ATTITUDE is sent here as ATTITUDE_QUATERNION (the one attitude message).
+STREAM_PROFILES: dict[str, dict[int, float]] = {
+    "onboard": {
+        mavlink.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
+        mavlink.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
+        mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 5.0,
+        mavlink.MAVLINK_MSG_ID_HIGHRES_IMU: 50.0,
+        mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 50.0,
+        mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 30.0,
+        mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 50.0,
+        mavlink.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
+        mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
+    },
+    "normal": {
+        mavlink.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
+        mavlink.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
+        mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0,
+        mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 15.0,
+        mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 1.0,
+        mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 5.0,
+        mavlink.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
+        mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
+    },
+}
+
+SAMPLE_STREAMS = frozenset({mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION})
+"""Streams sent per sensor sample (decimated to the requested interval, never faster than
+the sensor); all others are sent from the state on their own schedule."""
+
+STREAMABLE = frozenset(STREAM_PROFILES["onboard"]) | frozenset(STREAM_PROFILES["normal"])
+
+
+@dataclass(frozen=True)
+class MavlinkPortConfig:
+    """One MAVLink UDP link: bound to ``bind_host:local_port`` (0: any free port), sending
+    to ``remote_host:remote_port`` until a peer speaks, then to the peer. ``profile``: the
+    PX4 MAVLink mode whose default stream rates apply."""
+
+    local_port: int = field(default=14580, metadata={"range": (0, 65535)})
+    remote_port: int = field(default=14540, metadata={"range": (1, 65535)})
+    remote_host: str = "127.0.0.1"
+    bind_host: str = "127.0.0.1"
+    profile: str = field(default="onboard", metadata={"choices": tuple(STREAM_PROFILES)})
+
+
+class _Stream:
+    """Interval (s) and next due time of one message on one link; decimation keeps the
+    average rate exact (due advances by the interval) and does not burst after a gap."""
+
+    __slots__ = ("interval", "due")
+
+    def __init__(self, interval: float) -> None:
+        self.interval = interval
+        self.due = 0.0
+
+    def take(self, t: float, tolerance: float) -> bool:
+        """True if a message for time ``t`` is due (within ``tolerance``); schedules the next."""
+        if t < self.due - tolerance:
+            return False
+        self.due += self.interval
+        if self.due <= t:
+            self.due = t + self.interval
+        return True
+
+
+class MavlinkEndpoint:
+    """A PX4-like MAVLink instance on UDP: stream table, packing with its own sequence
+    numbers, batched sending, non-blocking receive. Used by one thread."""
+
+    def __init__(self, name: str, config: MavlinkPortConfig, system_id: int, component_id: int) -> None:
+        self.name = name
+        self.config = config
+        self.mav = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        self.mav.robust_parsing = True
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
+        self.sock.bind((config.bind_host, config.local_port))
+        self.sock.setblocking(False)
+        self.local_port: int = self.sock.getsockname()[1]
+        self.remote: tuple[str, int] = (config.remote_host, config.remote_port)
+        self.peer_seen = False
+        self.streams: dict[int, _Stream] = {}
+        for msg_id in STREAMABLE:
+            self.set_interval(msg_id, 0)
+        self._out = bytearray()
+        self.counters: dict[str, int] = {
+            "rx_datagrams": 0, "rx_messages": 0, "rx_bad": 0, "tx_messages": 0, "tx_datagrams": 0, "tx_bytes": 0,
+            "tx_errors": 0,
+        }
+
+    def default_rate(self, msg_id: int) -> float:
+        return STREAM_PROFILES[self.config.profile].get(msg_id, 0.0)
+
+    def set_interval(self, msg_id: int, interval_us: float) -> bool:
+        """SET_MESSAGE_INTERVAL semantics: -1 off, 0 the profile's default, > 0 µs.
+        False for a message this vehicle cannot stream."""
+        if msg_id not in STREAMABLE:
+            return False
+        if interval_us < 0:
+            self.streams.pop(msg_id, None)
+            return True
+        if interval_us == 0:
+            rate = self.default_rate(msg_id)
+            if rate <= 0.0:
+                self.streams.pop(msg_id, None)
+                return True
+            interval = 1.0 / rate
+        else:
+            interval = interval_us * 1e-6
+        stream = self.streams.get(msg_id)
+        if stream is None:
+            self.streams[msg_id] = _Stream(interval)
+        else:
+            stream.interval = interval
+        return True
+
+    def interval_us(self, msg_id: int) -> int:
+        """MESSAGE_INTERVAL semantics: -1 disabled, 0 not available, else µs."""
+        if msg_id not in STREAMABLE:
+            return 0
+        stream = self.streams.get(msg_id)
+        return -1 if stream is None else int(round(stream.interval * 1e6))
+
+    def next_due(self, msg_ids) -> float:
+        """Earliest due time among the streams of ``msg_ids`` that are on (inf if none)."""
+        return min((self.streams[i].due for i in msg_ids if i in self.streams), default=math.inf)
+
+    def due(self, msg_id: int, t: float, tolerance: float = 1e-6) -> bool:
+        stream = self.streams.get(msg_id)
+        return stream is not None and stream.take(t, tolerance)
+
+    def queue(self, msg: mavlink.MAVLink_message) -> None:
+        """Pack ``msg`` with this link's sequence number; sent at the next ``flush`` (or
+        now, if the datagram is full)."""
+        data = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        if len(self._out) + len(data) > MAX_DATAGRAM:
+            self.flush()
+        self._out += data
+        self.counters["tx_messages"] += 1
+
+    def flush(self) -> None:
+        if not self._out:
+            return
+        try:
+            self.sock.sendto(self._out, self.remote)
+            self.counters["tx_datagrams"] += 1
+            self.counters["tx_bytes"] += len(self._out)
+        except OSError:
+            # Nobody listening (ICMP refused) or a full socket buffer: the datagram is lost,
+            # as it would be on a radio link.
+            self.counters["tx_errors"] += 1
+        self._out.clear()
+
+    def receive(self) -> list[mavlink.MAVLink_message]:
+        """Every message that arrived since the last call; bad bytes are counted, dropped."""
+        out: list[mavlink.MAVLink_message] = []
+        while True:
+            try:
+                data, addr = self.sock.recvfrom(65536)
+            except (BlockingIOError, InterruptedError):
+                return out
+            except OSError:
+                # A previous datagram's ICMP error surfacing on this socket.
+                self.counters["tx_errors"] += 1
+                continue
+            self.counters["rx_datagrams"] += 1
+            self.remote = addr
+            self.peer_seen = True
+            for msg in self.mav.parse_buffer(data) or ():
+                if isinstance(msg, mavlink.MAVLink_bad_data):
+                    self.counters["rx_bad"] += 1
+                else:
+                    self.counters["rx_messages"] += 1
+                    out.append(msg)
+
+    def close(self) -> None:
+        self.sock.close()
