@@ -1,0 +1,839 @@
+"""Recording and replay of the service's data flow, as MCAP.
+
+Why MCAP: it is the open, self-describing log container Foxglove maintains (spec and
+readers for Python, C++, Go, Rust, TypeScript), opened directly by Foxglove and the ``mcap``
+CLI; it is chunked, compressed (zstd/lz4) and indexed, and its records can be read
+sequentially, so a file whose writer was killed before the summary stays readable up to
+its last complete chunk.
+
+One file per run; records are written in the order the calls were made, which is the
+control thread's order (replay depends on it):
+
+============  ===========================================================  ==================
+topic         message (JSON, schema encoding ``jsonschema``)                log_time (ns)
+============  ===========================================================  ==================
+/raw/<link>   ``{t, data}``: arrival time (s) and the bytes (base64);       arrival time
+              the MCAP sequence number counts the link's chunks
+/estimate     ``{t, p, v, q, omega, gyro_bias, accel_bias,                  t
+              covariance_diagonal, covariance}`` (see :class:`RecorderConfig`)
+/setpoint     the :class:`~offboard.PilotCommand` fields                    cmd.t
+/event        ``{t, kind, detail}``                                         t
+============  ===========================================================  ==================
+
+plus a metadata record ``companion``: each key of the caller's dict as a JSON string (the
+effective configuration, so replay can rebuild the same estimator) and ``recording``
+(format, options, versions, creation time). ``log_time`` is the process clock in integer
+ns (clamped at 0), which is what Foxglove's timeline shows.
+
+Encodings, and why:
+
+- Raw bytes are a base64 string marked ``contentEncoding: base64`` inside JSON: Foxglove
+  decodes that as a byte array and shows it next to ``t`` (a custom binary message
+  encoding would be ~12 % smaller after compression, measured, but Foxglove could not
+  open the channel at all). The float ``t`` is in the message because an integer-ns ``log_time``
+  cannot carry every double, and the decoders stamp measurements from ``t``: replay needs
+  the exact float.
+- Floats are JSON numbers: Python writes them with ``repr``, the shortest text that reads
+  back to the same double, so they round-trip bit-for-bit. NaN/inf are not JSON (Foxglove
+  rejects the message): they are written as null and counted (``non_finite``); the
+  estimator never holds them.
+- ``covariance_diagonal`` is JSON numbers (Foxglove plots it). The full (15, 15)
+  covariance, when configured, is one base64 string of little-endian float64, row-major:
+  as 225 JSON numbers it compresses to about the same size but costs ~5x the encoding time
+  (measured 240 vs 50 µs per estimate).
+
+Threading: the recording calls only put a tuple on an unbounded queue (~1 µs median; they
+never block and never drop). A writer thread encodes, compresses and writes, and every
+``flush_interval_s`` finishes the open MCAP chunk and fsyncs, so a killed process or a
+power cut loses at most that much. :meth:`Recorder.close` drains the queue and writes the
+summary and footer (time proportional to what is queued). If the writer falls behind, the
+queue grows: its depth is watched, and above ``queue_high_water`` the health says
+``behind`` and a warning is logged; nothing is dropped. A failing disk is counted
+(``write_errors``), the health says ``failed``, and what can no longer be written is
+counted as ``lost``; nothing is raised into the callers.
+
+Replay (:func:`replay`): the decoders are deterministic in the (t, data) sequence and the
+estimator is deterministic, so feeding the recorded chunks through fresh decoders into a
+fresh estimator and querying ``state_at(t)`` where estimates were recorded, in the
+recorded order, reproduces every recorded estimate exactly.
+"""
+from __future__ import annotations
+
+import base64
+import json
+import logging
+import math
+import os
+import platform
+import queue
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from importlib import metadata as package_metadata
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Callable, Iterator, Mapping
+
+import numpy as np
+from mcap.exceptions import InvalidMagic
+from mcap.records import Channel, Message, Metadata
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+from estimator import AttitudeSample, GnssFix, ImuSample, MagSample, NavState
+
+if TYPE_CHECKING:
+    from links import Chunk, Decoder
+    from offboard import PilotCommand
+
+log = logging.getLogger("companion.recording")
+
+FORMAT_VERSION = 1
+METADATA_NAME = "companion"
+RAW_PREFIX = "/raw/"
+TOPIC_ESTIMATE = "/estimate"
+TOPIC_SETPOINT = "/setpoint"
+TOPIC_EVENT = "/event"
+ESTIMATOR_INPUTS = (ImuSample, GnssFix, MagSample, AttitudeSample)
+"""The decoded types that go into ``Estimator.add``, live and in replay (anything else a
+decoder yields, e.g. FC status, does not touch the estimator)."""
+
+_MCAP_MAGIC = b"\x89MCAP0\r\n"
+_COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+_STATE_FIELDS = ("p", "v", "q", "omega", "gyro_bias", "accel_bias")
+_NS_MAX = 2 ** 64 - 1
+
+
+@dataclass(frozen=True)
+class RecorderConfig:
+    """How a recording is written.
+
+    ``covariance``: ``diagonal`` (default) writes the error-state variances, ``full`` also the
+    whole matrix. A minute of flight (400 Hz MAVLink IMU, 100 Hz estimates and setpoints,
+    zstd) takes ~4.3 MB with the diagonal, ~14 MB in full, and full adds little to the
+    replay check: p, v, q and the biases are compared exactly, and every update's gain runs
+    through the off-diagonal terms, so a divergence anywhere in the matrix shows there at
+    the next update; an exact replay also regenerates the full matrix offline.
+    ``flush_interval_s`` bounds what a killed process or a power cut loses (with ``fsync``);
+    shorter chunks compress a little worse. ``queue_high_water``: queued records beyond
+    which the health reports ``behind`` (nothing is dropped).
+    """
+
+    compression: str = field(default="zstd", metadata={"choices": tuple(_COMPRESSION)})
+    covariance: str = field(default="diagonal", metadata={"choices": ("diagonal", "full")})
+    flush_interval_s: float = field(default=1.0, metadata={"range": (0.01, 60.0), "unit": "s"})
+    fsync: bool = True
+    chunk_size_bytes: int = field(default=1 << 20, metadata={"range": (1024, 1 << 28), "unit": "B"})
+    queue_high_water: int = field(default=10000, metadata={"range": (10, 100_000_000)})
+
+
+# --- JSON schemas (Foxglove reads field names and types from them for its plots) -------
+
+def _array(n: int | None, description: str) -> dict:
+    a: dict = {"type": "array", "items": {"type": "number"}, "description": description}
+    if n is not None:
+        a["minItems"] = a["maxItems"] = n
+    return a
+
+
+_T = {"type": "number", "description": "process clock (s)"}
+_SCHEMAS: dict[str, dict] = {
+    "agile_companion.RawChunk": {
+        "type": "object",
+        "description": "Bytes as read from a link (one read), replayable through the link's decoder",
+        "properties": {
+            "t": {"type": "number", "description": "arrival time, process clock (s)"},
+            "data": {"type": "string", "contentEncoding": "base64", "description": "the bytes read"},
+        },
+        "required": ["t", "data"],
+    },
+    "agile_companion.Estimate": {
+        "type": "object",
+        "description": "The estimate the control loop used; non-finite numbers are written as null",
+        "properties": {
+            "t": _T,
+            "p": _array(3, "position, world ENU (m)"),
+            "v": _array(3, "velocity, world ENU (m/s)"),
+            "q": _array(4, "attitude body FLU -> world ENU, Hamilton [w, x, y, z]"),
+            "omega": _array(3, "bias-corrected body rate, FLU (rad/s)"),
+            "gyro_bias": _array(3, "gyro bias, body (rad/s)"),
+            "accel_bias": _array(3, "accelerometer bias, body (m/s^2)"),
+            "covariance_diagonal": _array(None, "error-state variances [dp, dtheta(world), dv, dbg, dba]"),
+            "covariance": {"type": "string", "contentEncoding": "base64",
+                           "description": "full error-state covariance, little-endian float64, row-major"},
+        },
+        "required": ["t", "p", "v", "q", "omega", "gyro_bias", "accel_bias"],
+    },
+    "agile_companion.Setpoint": {
+        "type": "object",
+        "description": "The setpoint sent to the flight controller",
+        "properties": {
+            "t": _T,
+            "body_rates": _array(3, "body rates, FLU (rad/s)"),
+            "thrust_normalized": {"type": "number", "description": "FC normalised thrust [0, 1]"},
+            "angular_accel": _array(3, "angular acceleration feed-forward, FLU (rad/s^2)"),
+            "thrust": {"type": "number", "description": "collective thrust (N)"},
+            "source": {"type": "string", "description": "controller that produced it"},
+            "solve_ms": {"type": "number", "description": "solver time (ms)"},
+        },
+        "required": ["t", "body_rates", "thrust_normalized", "source"],
+    },
+    "agile_companion.Event": {
+        "type": "object",
+        "description": "A service event",
+        "properties": {"t": _T, "kind": {"type": "string"}, "detail": {"type": "object"}},
+        "required": ["t", "kind", "detail"],
+    },
+}
+_RAW_SCHEMA, _ESTIMATE_SCHEMA, _SETPOINT_SCHEMA, _EVENT_SCHEMA = _SCHEMAS
+
+
+# --- encoding helpers -------------------------------------------------------------------
+
+def _json_default(obj: Any) -> Any:
+    """numpy values as plain JSON values (anything else is an encoding error)."""
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    raise TypeError(f"not JSON-serialisable: {type(obj).__name__}")
+
+
+def _finite(obj: Any) -> tuple[Any, int]:
+    """``obj`` with every non-finite float replaced by None, and how many were."""
+    if isinstance(obj, float):
+        return (obj, 0) if math.isfinite(obj) else (None, 1)
+    if isinstance(obj, dict):
+        out, n = {}, 0
+        for k, v in obj.items():
+            out[k], m = _finite(v)
+            n += m
+        return out, n
+    if isinstance(obj, (list, tuple)):
+        items = [_finite(v) for v in obj]
+        return [v for v, _ in items], sum(m for _, m in items)
+    if isinstance(obj, (np.ndarray, np.generic)):
+        return _finite(_json_default(obj))
+    return obj, 0
+
+
+def _dumps(obj: Any) -> tuple[bytes, int]:
+    """Compact JSON of ``obj`` and the number of non-finite floats written as null."""
+    try:
+        return json.dumps(obj, separators=(",", ":"), allow_nan=False, default=_json_default).encode(), 0
+    except ValueError:  # a NaN/inf somewhere: the rare path walks the object
+        clean, n = _finite(obj)
+        return json.dumps(clean, separators=(",", ":"), allow_nan=False, default=_json_default).encode(), n
+
+
+def _ns(t: float) -> int:
+    """Process time (s) as MCAP log_time: ns clamped to the unsigned 64-bit range."""
+    ns = float(t) * 1e9  # a Python float overflows to inf quietly
+    if not math.isfinite(ns):
+        return _NS_MAX if ns > 0 else 0
+    return min(max(0, round(ns)), _NS_MAX)
+
+
+def _b64(data: bytes) -> str:
+    return base64.b64encode(data).decode("ascii")
+
+
+def _vec(x) -> list:
+    return np.asarray(x, dtype=float).tolist()
+
+
+def _version(package: str) -> str:
+    try:
+        return package_metadata.version(package)
+    except package_metadata.PackageNotFoundError:
+        return "unknown"
+
+
+_STOP = object()
+
+
+class Recorder:
+    """Writes one MCAP recording; the recording calls never block (see the module docstring).
+
+    ``metadata``: JSON-able values (numpy arrays allowed; NaN is kept as Python's JSON
+    ``NaN`` so a configuration round-trips exactly), stored under the ``companion`` record;
+    the key ``recording`` is reserved. The file is created and its header and metadata
+    written (and fsynced) before the constructor returns: an existing file
+    (``FileExistsError``, never overwritten) or an unwritable path raises ``OSError`` here,
+    at start-up, and never later.
+
+    ``counters``: ``enqueued`` (calls accepted), ``records`` / ``bytes`` (messages and their
+    JSON bytes safely in the file as of the last flush), ``queue_depth_max``,
+    ``high_water_events``, ``non_finite``, ``encode_errors`` (objects that could not be
+    encoded, skipped), ``write_errors``, ``lost`` (accepted but not in the file: after a
+    write error, and the unflushed records it took with it), ``after_close`` (calls after
+    :meth:`close`, ignored), ``flushes``, ``file_bytes``.
+    """
+
+    def __init__(self, path: str | Path, metadata: Mapping[str, Any], clock: Callable[[], float] = time.monotonic,
+                 config: RecorderConfig = RecorderConfig()):
+        if "recording" in metadata:
+            raise ValueError("metadata key 'recording' is reserved for the recorder")
+        self.path = Path(path)
+        self.config = config
+        self._clock = clock
+        self.counters = dict.fromkeys(
+            ("enqueued", "records", "bytes", "queue_depth_max", "high_water_events", "non_finite", "encode_errors",
+             "write_errors", "lost", "after_close", "flushes", "file_bytes"), 0)
+        info = {
+            "format": FORMAT_VERSION, "compression": config.compression, "covariance": config.covariance,
+            "flush_interval_s": config.flush_interval_s, "clock_start": clock(),
+            # The one wall-clock reading: which day/flight this was (the records use the process clock).
+            "created_utc": datetime.now(timezone.utc).isoformat(),
+            "versions": {"agile-companion": _version("agile-companion"), "mcap": _version("mcap"),
+                         "numpy": np.__version__, "python": platform.python_version()},
+        }
+        entries = {k: json.dumps(v, default=_json_default) for k, v in {**metadata, "recording": info}.items()}
+        self._file = open(self.path, "xb")  # never over an earlier flight's recording
+        try:
+            self._writer = Writer(self._file, chunk_size=config.chunk_size_bytes,
+                                  compression=_COMPRESSION[config.compression])
+            self._writer.start(library=f"agile-companion/{info['versions']['agile-companion']}")
+            self._writer.add_metadata(METADATA_NAME, entries)
+            self._schema_ids = {name: self._writer.register_schema(name, "jsonschema", json.dumps(s).encode())
+                                for name, s in _SCHEMAS.items()}
+            self._channels = {topic: self._register(topic, schema) for topic, schema in (
+                (TOPIC_ESTIMATE, _ESTIMATE_SCHEMA), (TOPIC_SETPOINT, _SETPOINT_SCHEMA), (TOPIC_EVENT, _EVENT_SCHEMA))}
+            self._file.flush()
+            if config.fsync:
+                os.fsync(self._file.fileno())
+        except BaseException:
+            self._file.close()
+            raise
+        self._sequence: dict[int, int] = {}
+        self._pending_records = self._pending_bytes = 0
+        self._failed = self._behind = self._closed = False
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._lock = threading.Lock()
+        self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
+        self._thread.start()
+
+    # --- the recording calls (any thread; never block, never raise) ----------------------
+
+    def chunk(self, chunk: Chunk) -> None:
+        """A link's raw chunk (its ``measurements`` are not recorded: replay re-decodes)."""
+        self._put((self._write_raw, chunk))
+
+    def estimate(self, t: float, state: NavState) -> None:
+        """The estimate used at control time ``t`` (``estimator.state_at(t)``). It is encoded
+        later: the caller must not modify it afterwards."""
+        self._put((self._write_estimate, t, state))
+
+    def setpoint(self, cmd: PilotCommand) -> None:
+        """The setpoint sent to the FC."""
+        self._put((self._write_setpoint, cmd))
+
+    def event(self, t: float, kind: str, detail: Mapping[str, Any] | None = None) -> None:
+        """A service event with JSON-able details (numpy values allowed)."""
+        self._put((self._write_event, t, kind, detail or {}))
+
+    def _put(self, item: tuple) -> None:
+        with self._lock:  # so nothing slips in behind close()'s stop marker
+            if self._closed:
+                self.counters["after_close"] += 1
+                return
+            self.counters["enqueued"] += 1
+            self._queue.put(item)
+
+    # --- lifecycle ------------------------------------------------------------------------
+
+    def close(self, timeout: float | None = None) -> bool:
+        """Write everything queued, then the summary and footer, and close the file.
+        Idempotent; True once finished (False: still writing after ``timeout`` s — the file
+        is then readable up to its last flush)."""
+        with self._lock:
+            if not self._closed:
+                self._closed = True
+                self._queue.put((_STOP,))
+        self._thread.join(timeout)
+        return not self._thread.is_alive()
+
+    def __enter__(self) -> Recorder:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def health(self) -> dict:
+        """``state``: ``ok`` | ``behind`` (queue above the high-water mark) | ``failed``
+        (disk error) | ``closed``; the current ``queue_depth`` and the counters."""
+        if self._failed:
+            state = "failed"
+        elif self._closed and not self._thread.is_alive():
+            state = "closed"
+        else:
+            state = "behind" if self._behind else "ok"
+        return {"state": state, "path": str(self.path), "queue_depth": self._queue.qsize(), **self.counters}
+
+    # --- writer thread --------------------------------------------------------------------
+
+    def _run(self) -> None:
+        interval = self.config.flush_interval_s
+        last_flush = self._clock()
+        while True:
+            self._watch_depth(self._queue.qsize())
+            try:
+                item = self._queue.get(timeout=interval)
+            except queue.Empty:
+                if self._pending_records:
+                    self._flush()
+                    last_flush = self._clock()
+                continue
+            if item[0] is _STOP:
+                break
+            self._write(item)
+            now = self._clock()
+            if now - last_flush >= interval:
+                self._flush()
+                last_flush = now
+        self._finish()
+
+    def _watch_depth(self, depth: int) -> None:
+        c = self.counters
+        if depth > c["queue_depth_max"]:
+            c["queue_depth_max"] = depth
+        high = self.config.queue_high_water
+        if not self._behind and depth >= high:
+            self._behind = True
+            c["high_water_events"] += 1
+            log.warning("recorder %s is behind: %d records queued (high-water mark %d)", self.path, depth, high)
+        elif self._behind and depth <= high // 2:
+            self._behind = False
+            log.info("recorder %s caught up (%d queued)", self.path, depth)
+
+    def _write(self, item: tuple) -> None:
+        write, *args = item
+        if self._failed:
+            self.counters["lost"] += 1
+            return
+        try:
+            channel, log_time, payload = write(*args)
+        except Exception as e:  # a caller's object that cannot be encoded: counted, never fatal
+            self.counters["encode_errors"] += 1
+            if self.counters["encode_errors"] == 1:
+                log.error("recorder: cannot encode a record (%s); such records are skipped and counted", e)
+            return
+        seq = self._sequence.get(channel, 0)
+        self._sequence[channel] = (seq + 1) & 0xFFFFFFFF
+        try:
+            self._writer.add_message(channel, log_time, payload, log_time, seq)
+        except Exception as e:  # the disk (or the writer) failed: the file is not trusted past here
+            self._pending_records += 1
+            self._fail(e)
+            return
+        self._pending_records += 1
+        self._pending_bytes += len(payload)
+
+    def _encode(self, obj: Any) -> bytes:
+        payload, n = _dumps(obj)
+        self.counters["non_finite"] += n
+        return payload
+
+    def _register(self, topic: str, schema: str) -> int:
+        return self._writer.register_channel(topic, "json", self._schema_ids[schema])
+
+    def _write_raw(self, chunk: Chunk) -> tuple[int, int, bytes]:
+        topic = RAW_PREFIX + chunk.link
+        channel = self._channels.get(topic)
+        if channel is None:
+            channel = self._channels[topic] = self._register(topic, _RAW_SCHEMA)
+        return channel, _ns(chunk.t), self._encode({"t": chunk.t, "data": _b64(chunk.data)})
+
+    def _write_estimate(self, t: float, s: NavState) -> tuple[int, int, bytes]:
+        msg = {"t": t, **{name: _vec(getattr(s, name)) for name in _STATE_FIELDS}}
+        if s.covariance is not None:
+            P = np.asarray(s.covariance, dtype=float)
+            msg["covariance_diagonal"] = np.diagonal(P).tolist()
+            if self.config.covariance == "full":
+                msg["covariance"] = _b64(np.ascontiguousarray(P, dtype="<f8").tobytes())
+        return self._channels[TOPIC_ESTIMATE], _ns(t), self._encode(msg)
+
+    def _write_setpoint(self, cmd: PilotCommand) -> tuple[int, int, bytes]:
+        msg = {"t": cmd.t, "body_rates": _vec(cmd.body_rates), "thrust_normalized": float(cmd.thrust_normalized),
+               "angular_accel": _vec(cmd.angular_accel), "thrust": float(cmd.thrust), "source": str(cmd.source),
+               "solve_ms": float(cmd.solve_ms)}
+        return self._channels[TOPIC_SETPOINT], _ns(cmd.t), self._encode(msg)
+
+    def _write_event(self, t: float, kind: str, detail: Mapping[str, Any]) -> tuple[int, int, bytes]:
+        return self._channels[TOPIC_EVENT], _ns(t), self._encode({"t": t, "kind": str(kind), "detail": dict(detail)})
+
+    def _flush(self) -> None:
+        """Finish the open chunk and hand it to the disk (the loss bound on a kill)."""
+        if self._failed:
+            return
+        try:
+            self._writer.flush()
+            if self.config.fsync:
+                os.fsync(self._file.fileno())
+        except Exception as e:  # OSError from the disk above all; the thread must survive any
+            self._fail(e)
+            return
+        self._commit()
+
+    def _commit(self) -> None:
+        c = self.counters
+        c["records"] += self._pending_records
+        c["bytes"] += self._pending_bytes
+        c["flushes"] += 1
+        c["file_bytes"] = self._file.tell()
+        self._pending_records = self._pending_bytes = 0
+
+    def _fail(self, e: Exception) -> None:
+        self.counters["write_errors"] += 1
+        self.counters["lost"] += self._pending_records
+        self._pending_records = self._pending_bytes = 0
+        self._failed = True
+        log.error("recorder %s: write failed (%s); recording stopped, further records are counted as lost",
+                  self.path, e)
+
+    def _finish(self) -> None:
+        try:
+            if not self._failed:
+                try:
+                    self._writer.finish()
+                    self._file.flush()
+                    if self.config.fsync:
+                        os.fsync(self._file.fileno())
+                except Exception as e:
+                    self._fail(e)
+                else:
+                    self._commit()
+        finally:
+            try:
+                self._file.close()
+            except Exception as e:  # the buffered tail could not be written
+                if not self._failed:
+                    self._fail(e)
+
+
+# --- reading ------------------------------------------------------------------------------
+
+@dataclass(frozen=True, slots=True)
+class RawRecord:
+    """A recorded chunk: ``link``, arrival time ``t`` (s), the bytes, the link's chunk number."""
+
+    link: str
+    t: float
+    data: bytes
+    seq: int
+
+
+@dataclass(frozen=True, slots=True)
+class EstimateRecord:
+    """A recorded estimate at control time ``t``, with :class:`~estimator.NavState`'s field
+    names and shapes; ``covariance`` (15, 15) only when recorded in full, else None."""
+
+    t: float
+    p: np.ndarray
+    v: np.ndarray
+    q: np.ndarray
+    omega: np.ndarray
+    gyro_bias: np.ndarray
+    accel_bias: np.ndarray
+    covariance_diagonal: np.ndarray | None
+    covariance: np.ndarray | None
+
+
+@dataclass(frozen=True, slots=True)
+class SetpointRecord:
+    """A recorded setpoint (the :class:`~offboard.PilotCommand` fields)."""
+
+    t: float
+    body_rates: np.ndarray
+    thrust_normalized: float
+    angular_accel: np.ndarray
+    thrust: float
+    source: str
+    solve_ms: float
+
+
+@dataclass(frozen=True, slots=True)
+class EventRecord:
+    t: float
+    kind: str
+    detail: dict
+
+
+Record = RawRecord | EstimateRecord | SetpointRecord | EventRecord
+
+
+def _float(x) -> float:
+    return math.nan if x is None else float(x)
+
+
+def _decode(topic: str, message: Message) -> Record | None:
+    d = json.loads(message.data)
+    if topic.startswith(RAW_PREFIX):
+        return RawRecord(topic[len(RAW_PREFIX):], float(d["t"]), base64.b64decode(d["data"]), message.sequence)
+    if topic == TOPIC_ESTIMATE:
+        full, diag = d.get("covariance"), d.get("covariance_diagonal")
+        P = None
+        if full is not None:
+            P = np.frombuffer(base64.b64decode(full), dtype="<f8").astype(float)
+            P = P.reshape(math.isqrt(P.size), -1)
+        return EstimateRecord(float(d["t"]), **{name: np.array(d[name], dtype=float) for name in _STATE_FIELDS},
+                              covariance_diagonal=None if diag is None else np.array(diag, dtype=float),
+                              covariance=P)
+    if topic == TOPIC_SETPOINT:
+        return SetpointRecord(float(d["t"]), np.array(d["body_rates"], dtype=float), _float(d["thrust_normalized"]),
+                              np.array(d["angular_accel"], dtype=float), _float(d["thrust"]), d["source"],
+                              _float(d["solve_ms"]))
+    if topic == TOPIC_EVENT:
+        return EventRecord(float(d["t"]), d["kind"], d["detail"])
+    return None  # a topic this version does not know
+
+
+def _topic(record: Record) -> str:
+    if isinstance(record, RawRecord):
+        return RAW_PREFIX + record.link
+    return {EstimateRecord: TOPIC_ESTIMATE, SetpointRecord: TOPIC_SETPOINT, EventRecord: TOPIC_EVENT}[type(record)]
+
+
+class RecordingReader:
+    """Iterator over a recording's records in file order (see :func:`read_recording`).
+
+    After the iteration: ``complete`` (the footer was reached), ``truncated`` (the file ends
+    early or is damaged at its end, e.g. the writer was killed) with ``error`` saying what
+    stopped the reading, ``records`` read. A file that is not MCAP raises ``ValueError``.
+    """
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.complete = self.truncated = False
+        self.error: str | None = None
+        self.records = 0
+        self._records = self._read()
+
+    def __iter__(self) -> RecordingReader:
+        return self
+
+    def __next__(self) -> Record:
+        return next(self._records)
+
+    def _read(self) -> Iterator[Record]:
+        with self.path.open("rb") as f:
+            # CRCs validated: a damaged chunk ends the reading like a truncation, never wrong data.
+            stream = StreamReader(f, validate_crcs=True).records
+            topics: dict[int, str] = {}
+            started = False
+            while True:
+                try:
+                    record = next(stream)
+                except StopIteration:  # the reader stops after the footer and the closing magic
+                    self.complete = True
+                    return
+                except InvalidMagic:
+                    if not started:
+                        raise ValueError(f"{self.path}: not an MCAP file") from None
+                    self.truncated, self.error = True, "invalid closing magic"
+                    return
+                except Exception as e:  # whatever the tail of an unfinished file makes the parser raise
+                    self.truncated, self.error = True, f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
+                    return
+                started = True
+                if isinstance(record, Channel):
+                    topics[record.id] = record.topic
+                elif isinstance(record, Message):
+                    decoded = _decode(topics[record.channel_id], record)
+                    if decoded is not None:
+                        self.records += 1
+                        yield decoded
+
+
+def read_recording(path: str | Path) -> RecordingReader:
+    """The records of a recording in file order (= the order they were recorded), as far as
+    the file is readable; check ``truncated`` on the returned reader afterwards."""
+    return RecordingReader(path)
+
+
+def is_recording(path: str | Path) -> bool:
+    """Whether the file starts with the MCAP magic (for ``companion inspect``'s dispatch)."""
+    with Path(path).open("rb") as f:
+        return f.read(len(_MCAP_MAGIC)) == _MCAP_MAGIC
+
+
+def recording_metadata(path: str | Path) -> dict:
+    """The ``companion`` metadata (each key decoded from JSON), ``{}`` if the file ends
+    before it. It is written right after the header, so truncated files have it."""
+    with Path(path).open("rb") as f:
+        stream = StreamReader(f, emit_chunks=True).records
+        while True:
+            try:
+                record = next(stream)
+            except InvalidMagic:
+                raise ValueError(f"{path}: not an MCAP file") from None
+            except Exception:  # end of the file (or its damaged end) before the metadata
+                return {}
+            if isinstance(record, Metadata) and record.name == METADATA_NAME:
+                return {k: json.loads(v) for k, v in record.metadata.items()}
+
+
+# --- replay -------------------------------------------------------------------------------
+
+@dataclass
+class ReplayResult:
+    """What replaying a recording gave.
+
+    ``estimates``: recorded estimates compared; ``exact``: of those, how many the replay
+    reproduced bit-for-bit (every recorded field equal); ``no_state``: how often the
+    replayed estimator had no state there; ``max_abs_diff``: per field over the estimates
+    it had (``covariance`` only if recorded in full). ``chunks`` / ``bytes`` per link fed,
+    ``skipped_chunks`` per link without a decoder, ``measurements`` per type fed to the
+    estimator, ``decoder_counters`` after the replay. ``t`` (k,) and ``recorded`` /
+    ``replayed``: per field (k, n) arrays for plotting, NaN rows where there was no state.
+    """
+
+    estimates: int = 0
+    exact: int = 0
+    no_state: int = 0
+    max_abs_diff: dict[str, float] = field(default_factory=dict)
+    chunks: dict[str, int] = field(default_factory=dict)
+    bytes: dict[str, int] = field(default_factory=dict)
+    skipped_chunks: dict[str, int] = field(default_factory=dict)
+    measurements: dict[str, int] = field(default_factory=dict)
+    decoder_counters: dict[str, dict] = field(default_factory=dict)
+    truncated: bool = False
+    error: str | None = None
+    t: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    recorded: dict[str, np.ndarray] = field(default_factory=dict)
+    replayed: dict[str, np.ndarray] = field(default_factory=dict)
+
+    @property
+    def identical(self) -> bool:
+        """Every recorded estimate reproduced exactly."""
+        return self.exact == self.estimates
+
+    def summary(self) -> dict:
+        """The scalar results (for JSON output)."""
+        return {"estimates": self.estimates, "exact": self.exact, "identical": self.identical,
+                "no_state": self.no_state,
+                "max_abs_diff": self.max_abs_diff, "chunks": self.chunks, "skipped_chunks": self.skipped_chunks,
+                "measurements": self.measurements, "decoder_counters": self.decoder_counters,
+                "truncated": self.truncated, "error": self.error}
+
+
+def _recorded_fields(r: EstimateRecord) -> dict[str, np.ndarray]:
+    """The fields a recorded estimate carries (the covariance parts as far as recorded)."""
+    out = {name: getattr(r, name) for name in _STATE_FIELDS}
+    if r.covariance_diagonal is not None:
+        out["covariance_diagonal"] = r.covariance_diagonal
+    if r.covariance is not None:
+        out["covariance"] = r.covariance
+    return out
+
+
+def _state_fields(s: NavState) -> dict[str, np.ndarray]:
+    """The same fields of a live state."""
+    out = {name: np.asarray(getattr(s, name), dtype=float) for name in _STATE_FIELDS}
+    if s.covariance is not None:
+        P = np.asarray(s.covariance, dtype=float)
+        out["covariance_diagonal"], out["covariance"] = np.diagonal(P), P
+    return out
+
+
+def _plot_rows(rows: list[dict[str, np.ndarray] | None]) -> dict[str, np.ndarray]:
+    """Per field (k, n): the rows stacked, NaN where a row has no state (or not the field)."""
+    out = {}
+    for name in (*_STATE_FIELDS, "covariance_diagonal"):
+        n = next((r[name].size for r in rows if r is not None and name in r), 0)
+        out[name] = np.array([r[name] if r is not None and name in r else np.full(n, np.nan)
+                              for r in rows]).reshape(len(rows), n)
+    return out
+
+
+def add_measurements(estimator, measurements) -> int:
+    """Every estimator input among ``measurements`` into ``estimator.add``, in order; how
+    many. The service and :func:`replay` share this, so they feed the filter alike."""
+    n = 0
+    for m in measurements:
+        if isinstance(m, ESTIMATOR_INPUTS):
+            estimator.add(m)
+            n += 1
+    return n
+
+
+def replay(path: str | Path, decoders: Mapping[str, Decoder], estimator) -> ReplayResult:
+    """Feed the recorded chunks through ``decoders[link].decode(t, data)`` into ``estimator``
+    (via :func:`add_measurements`) and compare ``estimator.state_at(t)`` with every recorded
+    estimate, in the recorded order. ``decoders`` and ``estimator`` must be fresh and built
+    from the recording's configuration (:func:`recording_metadata`)."""
+    res = ReplayResult()
+    chunks, nbytes, skipped, kinds = Counter(), Counter(), Counter(), Counter()
+    diff: dict[str, float] = {}
+    times: list[float] = []
+    rec_rows: list[dict] = []
+    rep_rows: list[dict | None] = []
+    reader = read_recording(path)
+    for r in reader:
+        if isinstance(r, RawRecord):
+            decoder = decoders.get(r.link)
+            if decoder is None:
+                skipped[r.link] += 1
+                continue
+            chunks[r.link] += 1
+            nbytes[r.link] += len(r.data)
+            decoded = decoder.decode(r.t, r.data)
+            add_measurements(estimator, decoded)
+            kinds.update(type(m).__name__ for m in decoded if isinstance(m, ESTIMATOR_INPUTS))
+        elif isinstance(r, EstimateRecord):
+            res.estimates += 1
+            s = estimator.state_at(r.t)
+            want = _recorded_fields(r)
+            got = None if s is None else _state_fields(s)
+            times.append(r.t)
+            rec_rows.append(want)
+            rep_rows.append(got)
+            if got is None:
+                res.no_state += 1
+                continue
+            same = True
+            for name, a in want.items():
+                b = got[name]
+                d = float(np.max(np.abs(a - b))) if a.shape == b.shape else math.inf
+                diff[name] = max(diff.get(name, 0.0), d)
+                same = same and a.shape == b.shape and bool(np.array_equal(a, b))
+            res.exact += same
+    res.max_abs_diff = diff
+    res.chunks, res.bytes, res.skipped_chunks, res.measurements = dict(chunks), dict(nbytes), dict(skipped), dict(kinds)
+    res.decoder_counters = {link: dict(getattr(d, "counters", {})) for link, d in decoders.items()}
+    res.truncated, res.error = reader.truncated, reader.error
+    res.t = np.array(times, dtype=float)
+    res.recorded, res.replayed = _plot_rows(rec_rows), _plot_rows(rep_rows)
+    return res
+
+
+def inspect_recording(path: str | Path) -> dict:
+    """Summary of a recording for ``companion inspect``: ``duration_s`` (first to last
+    record time), ``records`` per topic, ``links`` (chunks and bytes per link),
+    ``estimates``, ``setpoints`` / ``setpoint_sources``, ``events``
+    by kind, ``truncated`` / ``complete`` / ``error``, ``file_bytes``, ``metadata_keys``."""
+    path = Path(path)
+    topics, links_chunks, links_bytes, sources, events = Counter(), Counter(), Counter(), Counter(), Counter()
+    t0, t1 = math.inf, -math.inf
+    reader = read_recording(path)
+    for r in reader:
+        topics[_topic(r)] += 1
+        t0, t1 = min(t0, r.t), max(t1, r.t)
+        if isinstance(r, RawRecord):
+            links_chunks[r.link] += 1
+            links_bytes[r.link] += len(r.data)
+        elif isinstance(r, SetpointRecord):
+            sources[r.source] += 1
+        elif isinstance(r, EventRecord):
+            events[r.kind] += 1
+    return {
+        "path": str(path), "file_bytes": path.stat().st_size, "complete": reader.complete,
+        "truncated": reader.truncated, "error": reader.error,
+        "duration_s": t1 - t0 if reader.records else 0.0, "t_start": t0 if reader.records else None,
+        "t_end": t1 if reader.records else None, "records": dict(topics),
+        "links": {k: {"chunks": links_chunks[k], "bytes": links_bytes[k]} for k in sorted(links_chunks)},
+        "estimates": topics[TOPIC_ESTIMATE],
+        "setpoints": topics[TOPIC_SETPOINT], "setpoint_sources": dict(sources), "events": dict(events),
+        "metadata_keys": sorted(recording_metadata(path)),
+    }
