@@ -99,7 +99,6 @@ ESTIMATOR_INPUTS = (ImuSample, GnssFix, MagSample, AttitudeSample)
 """The decoded types that go into ``Estimator.add``, live and in replay (anything else a
 decoder yields, e.g. FC status, does not touch the estimator)."""
 
-_MCAP_MAGIC = b"\x89MCAP0\r\n"
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 _STATE_FIELDS = ("p", "v", "q", "omega", "gyro_bias", "accel_bias")
 _NS_MAX = 2 ** 64 - 1
@@ -650,12 +649,6 @@ def read_recording(path: str | Path) -> RecordingReader:
     """The records of a recording in file order (= the order they were recorded), as far as
     the file is readable; check ``truncated`` on the returned reader afterwards."""
     return RecordingReader(path)
-
-
-def is_recording(path: str | Path) -> bool:
-    """Whether the file starts with the MCAP magic (for ``companion inspect``'s dispatch)."""
-    with Path(path).open("rb") as f:
-        return f.read(len(_MCAP_MAGIC)) == _MCAP_MAGIC
 
 
 def recording_metadata(path: str | Path) -> dict:

@@ -28,7 +28,7 @@ from mcap.reader import make_reader
 from companion.config import build, to_table
 from companion.recording import (
     EstimateRecord, EventRecord, RawRecord, Recorder, RecorderConfig, SetpointRecord, add_measurements,
-    inspect_recording, is_recording, read_recording, recording_metadata, replay,
+    inspect_recording, read_recording, recording_metadata, replay,
 )
 from estimator import (
     AttitudeSample, Estimator, EstimatorConfig, FixQuality, GnssFix, ImuSample, MagSample, NavState, synthetic,
@@ -304,7 +304,6 @@ def test_inspect_summary(flight):
     mb_per_min = s["file_bytes"] / s["duration_s"] * 60 / 1e6
     print(f"\nrecording: {s['file_bytes'] / 1e3:.0f} kB for {s['duration_s']:.1f} s = {mb_per_min:.1f} MB/min "
           f"(400 Hz IMU, 50 Hz attitude, 100 Hz estimates with full covariance and setpoints)")
-    assert is_recording(flight.path)
 
 
 def test_truncated_copy_replays_its_readable_prefix(flight, tmp_path):
@@ -329,7 +328,6 @@ def test_truncated_copy_replays_its_readable_prefix(flight, tmp_path):
     cut.write_bytes(b"not an mcap file at all")
     with pytest.raises(ValueError):
         list(read_recording(cut))
-    assert not is_recording(cut)
 
 
 def test_killed_writer_leaves_a_readable_file(tmp_path):
