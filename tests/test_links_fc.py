@@ -670,3 +670,66 @@ def test_link_serial_device_vanishes_and_returns(tmp_path):
                 os.close(fd)
             except OSError:
                 pass
+
+
+def test_link_against_the_virtual_vehicle():
+    """The link on the virtual vehicle (sitl.virtual, PX4-like over loopback UDP): streams at
+    the requested rate on the FC clock, gravity along +z FLU, level facing east, arming and
+    OFFBOARD by PX4's rules (a setpoint stream first)."""
+    virtual = pytest.importorskip("sitl.virtual")
+    from sitl import SimConfig
+    from sitl.virtual_mavlink import MavlinkPortConfig
+
+    port = free_udp_port()
+    gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    gcs.bind(("127.0.0.1", 0))
+    chunks: list[Chunk] = []
+    link = FcLink(FcLinkConfig(connection=f"udpin://127.0.0.1:{port}", heartbeat_timeout_s=1.5), chunks.append)
+    vehicle = virtual.VirtualVehicle(SimConfig(), virtual.VirtualVehicleConfig(
+        companion=MavlinkPortConfig(local_port=0, remote_port=port),
+        gcs=MavlinkPortConfig(local_port=0, remote_port=gcs.getsockname()[1], profile="normal"),
+        arm_ready_s=0.2))
+    streaming = threading.Event()
+
+    def stream():
+        while streaming.is_set():
+            link.send_rates(np.zeros(3), 0.2)
+            time.sleep(0.02)
+
+    streamer = threading.Thread(target=stream, daemon=True)
+    link.start()
+    vehicle.start()
+    try:
+        assert wait_for(lambda: link.connected and link.mode == "AUTO.LOITER" and not link.armed, timeout=10.0)
+        n0 = len(chunks)
+        assert wait_for(lambda: sum(isinstance(m, ImuSample) for c in chunks[n0:] for m in c.measurements) > 600,
+                        timeout=10.0)
+        rows = [(c.t, m) for c in chunks[n0:] for m in c.measurements if isinstance(m, ImuSample)][-400:]
+        t = np.array([m.t for _, m in rows])
+        assert np.median(np.diff(t)) == pytest.approx(1 / 400, rel=0.01)  # 400 Hz on the FC's clock
+        lag = np.array([arrival - m.t for arrival, m in rows])
+        assert lag.min() >= 0.0 and np.median(lag) < 0.01
+        np.testing.assert_allclose(np.mean([m.accel for _, m in rows], axis=0), [0, 0, 9.81], atol=0.1)
+        att = [m for c in chunks for m in c.measurements if isinstance(m, AttitudeSample)][-1]
+        assert abs(float(att.q @ np.array([1.0, 0, 0, 0]))) == pytest.approx(1.0, abs=1e-3)
+
+        assert link.arm() and link.wait_ack(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 3.0) == mavlink.MAV_RESULT_ACCEPTED
+        assert link.start_offboard()
+        assert link.wait_ack(mavlink.MAV_CMD_DO_SET_MODE, 3.0) == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+        streaming.set()
+        streamer.start()
+        time.sleep(1.3)  # PX4 wants the stream alive for a second before OFFBOARD
+        assert link.start_offboard()
+        assert link.wait_ack(mavlink.MAV_CMD_DO_SET_MODE, 3.0) == mavlink.MAV_RESULT_ACCEPTED
+        assert wait_for(lambda: link.mode == "OFFBOARD" and link.armed)
+        assert link.land() and link.wait_ack(mavlink.MAV_CMD_NAV_LAND, 3.0) == mavlink.MAV_RESULT_ACCEPTED
+        assert wait_for(lambda: link.mode == "AUTO.LAND")
+        assert link.disarm(force=True)
+        assert wait_for(lambda: not link.armed)
+        assert vehicle.counters["setpoints"] > 0
+        assert link.counters["bad_data"] == 0 and link.counters["decoder_errors"] == 0
+    finally:
+        streaming.clear()
+        vehicle.stop()
+        link.stop()
+        gcs.close()
