@@ -2,9 +2,8 @@
 
 ``inspect_path`` sniffs the format from the file's first bytes and dispatches through
 ``INSPECTORS`` (format name → function of the path returning the summary dict). A format
-that is recognised but has no inspector registered (``mcap`` recordings, until
-``companion.recording`` registers one with ``INSPECTORS["mcap"] = ...``) is reported as
-unsupported rather than guessed at.
+that is recognised but has no inspector registered is reported as unsupported rather than
+guessed at. Recordings (``mcap``) are summarised by ``companion.recording``.
 
 Every summary carries the DESIGN.md keys — ``format``, ``nmea_sentences`` (valid ones),
 ``nmea_bad_checksum``, ``nmea_types`` (``{"GGA": n}``, talker stripped),
@@ -22,6 +21,8 @@ from typing import Callable
 import numpy as np
 
 from links.nmea import GnssDecoder, NmeaFramer, seconds_of_day, sentence_type
+
+from .recording import inspect_recording
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 _TLOG_YEARS_US = (946684800 * 10**6, 4102444800 * 10**6)
@@ -161,8 +162,12 @@ def inspect_tlog(path: Path) -> dict:
     }
 
 
-INSPECTORS: dict[str, Callable[[Path], dict]] = {"nmea": inspect_nmea, "tlog": inspect_tlog}
-"""Format → inspector. ``mcap`` is detected; its inspector belongs to the recording module."""
+def inspect_mcap(path: Path) -> dict:
+    return {**_empty(), "format": "mcap", **inspect_recording(path)}
+
+
+INSPECTORS: dict[str, Callable[[Path], dict]] = {"nmea": inspect_nmea, "tlog": inspect_tlog, "mcap": inspect_mcap}
+"""Format → inspector."""
 
 
 def inspect_path(path: str | Path) -> dict:

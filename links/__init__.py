@@ -3,6 +3,12 @@ MAVLink FC link, Zenoh telemetry. Each link owns its device, its framing, its re
 and its counters, and hands out typed measurements (``Chunk``s, see ``links.base``)."""
 from . import frames
 from .base import Chunk, Clock, Decoder, Sink
+from .fc import FcLink, FcLinkConfig
+from .fc_connection import MavlinkEndpoint, parse_connection
+from .fc_decoder import (
+    PX4_MODES, CommandAck, FcClock, FcClockConfig, FcDecoder, FcDecoderConfig, FcLocalPosition, FcStatus, FcText,
+    px4_custom_mode, px4_mode_name,
+)
 from .mag import MagDecoder, MagDecoderConfig, encode_mag_line
 from .nmea import (
     NOMINAL_SIGMA_M, GnssDecoder, GnssDecoderConfig, NmeaFramer, encode_gnss_epoch, encode_sentence, nmea_checksum,
@@ -12,6 +18,9 @@ from .serial import SerialConfig, SerialLink
 
 __all__ = [
     "frames", "Chunk", "Clock", "Decoder", "Sink",
+    "FcLink", "FcLinkConfig", "MavlinkEndpoint", "parse_connection", "PX4_MODES", "CommandAck", "FcClock",
+    "FcClockConfig", "FcDecoder", "FcDecoderConfig", "FcLocalPosition", "FcStatus", "FcText", "px4_custom_mode",
+    "px4_mode_name",
     "MagDecoder", "MagDecoderConfig", "encode_mag_line", "NOMINAL_SIGMA_M", "GnssDecoder", "GnssDecoderConfig",
     "NmeaFramer", "encode_gnss_epoch", "encode_sentence", "nmea_checksum", "sentence_type",
     "SerialConfig", "SerialLink",
