@@ -11,7 +11,7 @@ Pacing: ``SimVehicle`` (hovering=False, disarmed on the ground) is advanced to
 incoming datagram, and at least every ``step_s`` (steps of at most one IMU period). Every measurement is turned into its
 wire format when it is delivered (at its arrival time): ImuSample → HIGHRES_IMU (FRD,
 ``time_usec`` = FC boot time of the sample's validity; FC boot = simulation start),
-AttitudeSample → ATTITUDE_QUATERNION (NED/FRD), GnssFix → one NMEA epoch on the GNSS pty,
+AttitudeSample → ATTITUDE_QUATERNION and ATTITUDE (NED/FRD), GnssFix → one NMEA epoch on the GNSS pty,
 MagSample → one ``$PCMAG`` line on the magnetometer pty (field in sensor axes:
 ``mag_axes @ field_FLU``, FRD by default so the link's axis mapping is exercised).
 
@@ -141,6 +141,11 @@ class VirtualVehicleConfig:
             raise ValueError(f"mag_axes must be 3x3, got shape {np.shape(self.mag_axes)}")
 
 
+def _int(value: float, default: int = -1) -> int:
+    """A command parameter as an integer (clients send NaN for "unused")."""
+    return int(value) if math.isfinite(value) else default
+
+
 def _as_param_float(value: float, param_type: int) -> float:
     """PARAM_VALUE's float field: PX4 sends integers byte-wise (the int32's bits)."""
     if param_type == mavlink.MAV_PARAM_TYPE_INT32:
@@ -226,7 +231,8 @@ class VirtualVehicle:
         self.events: list[dict] = []
         self.counters: dict = {
             "iterations": 0, "commands": {}, "commands_unsupported": {}, "commands_rejected": {},
-            "setpoints": 0, "setpoints_unsupported": 0, "messages_ignored": {}, "gnss_epochs": 0, "mag_lines": 0,
+            "setpoints": 0, "setpoints_unsupported": 0, "messages_ignored": {}, "handler_errors": {},
+            "gnss_epochs": 0, "mag_lines": 0,
         }
         # Pacing: lateness of each HIGHRES_IMU sent (send time - arrival time).
         self._lateness = np.zeros(_LATENCY_RING)
@@ -350,7 +356,12 @@ class VirtualVehicle:
         self._supervise()
         for link in self._links:
             for msg in link.receive():
-                self._handle(link, msg)
+                try:
+                    self._handle(link, msg)
+                except Exception as e:  # noqa: BLE001 - a client's message must never stop the vehicle
+                    errors = self.counters["handler_errors"]
+                    errors[msg.get_type()] = errors.get(msg.get_type(), 0) + 1
+                    self.counters["last_handler_error"] = repr(e)
         self._stream_state()
         for link in self._links:
             link.flush()
@@ -426,18 +437,29 @@ class VirtualVehicle:
             self._imu_arrivals.append(arrival)
 
     def _on_attitude(self, m: AttitudeSample) -> None:
-        msg = None
+        """The FC's attitude estimate as ATTITUDE_QUATERNION and ATTITUDE (Euler ZYX), NED/FRD,
+        with the latest gyro sample as the rates."""
         tolerance = 0.5 / self.sim_config.attitude.rate_hz
-        for link in self._links:
-            if link.due(mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, m.t, tolerance):
-                if msg is None:
-                    q = q_enu_flu_to_ned_frd(m.q)
-                    if q[0] < 0.0:
-                        q = -q
-                    msg = mavlink.MAVLink_attitude_quaternion_message(
-                        int(m.t * 1e3), float(q[0]), float(q[1]), float(q[2]), float(q[3]), *self._gyro_frd
-                    )
-                link.queue(msg)
+        q = None
+        for msg_id in (mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, mavlink.MAVLINK_MSG_ID_ATTITUDE):
+            msg = None
+            for link in self._links:
+                if link.due(msg_id, m.t, tolerance):
+                    if msg is None:
+                        if q is None:
+                            q = q_enu_flu_to_ned_frd(m.q)
+                            q = -q if q[0] < 0.0 else q
+                        msg = self._attitude_message(msg_id, int(m.t * 1e3), q)
+                    link.queue(msg)
+
+    def _attitude_message(self, msg_id: int, boot_ms: int, q: np.ndarray):
+        w, x, y, z = (float(v) for v in q)
+        if msg_id == mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
+            return mavlink.MAVLink_attitude_quaternion_message(boot_ms, w, x, y, z, *self._gyro_frd)
+        roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+        pitch = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
+        yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+        return mavlink.MAVLink_attitude_message(boot_ms, roll, pitch, yaw, *self._gyro_frd)
 
     def _stream_state(self) -> None:
         t = self.sim.t
@@ -582,15 +604,19 @@ class VirtualVehicle:
             for i in range(len(self._params)):
                 link.queue(self._param_value(i))
         elif kind == "PARAM_REQUEST_READ":
-            name = msg.param_id.rstrip("\x00") if isinstance(msg.param_id, str) else msg.param_id
-            index = msg.param_index if msg.param_index >= 0 else self._param_index(name)
+            index = msg.param_index if msg.param_index >= 0 else self._param_index(msg.param_id)
             if index is not None and 0 <= index < len(self._params):
                 link.queue(self._param_value(index))
         elif kind == "PARAM_SET":
             # Read-only: answering with the unchanged value is how a refused set looks.
-            index = self._param_index(msg.param_id.rstrip("\x00"))
+            index = self._param_index(msg.param_id)
             if index is not None:
                 link.queue(self._param_value(index))
+        elif kind == "PING":
+            # A ping request (no target) is answered with the same time and sequence.
+            if msg.target_system == 0 and msg.target_component == 0:
+                link.queue(mavlink.MAVLink_ping_message(msg.time_usec, msg.seq, msg.get_srcSystem(),
+                                                        msg.get_srcComponent()))
         elif kind == "TIMESYNC":
             if msg.tc1 == 0:
                 now_ns = int((self._clock() - self._t0) * 1e9)
@@ -631,7 +657,7 @@ class VirtualVehicle:
             link.queue(followup)
 
     def _cmd_arm_disarm(self, link, p) -> tuple[int, list]:
-        force = int(round(p[1])) == FORCE_MAGIC
+        force = p[1] == FORCE_MAGIC
         if p[0] == 1.0:
             if self.sim.fc.armed:
                 return mavlink.MAV_RESULT_ACCEPTED, []
@@ -649,9 +675,9 @@ class VirtualVehicle:
         return mavlink.MAV_RESULT_DENIED, []
 
     def _cmd_set_mode(self, link, p) -> tuple[int, list]:
-        if not int(p[0]) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+        if not _int(p[0], 0) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return mavlink.MAV_RESULT_DENIED, []
-        main, sub = int(p[1]), int(p[2])
+        main, sub = _int(p[1]), _int(p[2], 0)
         fc = self.sim.fc
         ok = False
         if main == Px4MainMode.OFFBOARD:
@@ -681,16 +707,18 @@ class VirtualVehicle:
         return mavlink.MAV_RESULT_ACCEPTED, []
 
     def _cmd_set_interval(self, link, p) -> tuple[int, list]:
-        ok = link.set_interval(int(p[0]), p[1])
+        ok = math.isfinite(p[1]) and link.set_interval(_int(p[0]), p[1])
         self._state_due = 0.0
         return (mavlink.MAV_RESULT_ACCEPTED if ok else mavlink.MAV_RESULT_DENIED), []
 
     def _cmd_get_interval(self, link, p) -> tuple[int, list]:
-        msg_id = int(p[0])
+        msg_id = _int(p[0])
+        if msg_id < 0:
+            return mavlink.MAV_RESULT_DENIED, []
         return mavlink.MAV_RESULT_ACCEPTED, [mavlink.MAVLink_message_interval_message(msg_id, link.interval_us(msg_id))]
 
     def _cmd_request_message(self, link, p) -> tuple[int, list]:
-        msg_id = int(p[0])
+        msg_id = _int(p[0])
         if msg_id == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             return mavlink.MAV_RESULT_ACCEPTED, [self._autopilot_version()]
         build = dict(self._state_streams).get(msg_id)

@@ -56,14 +56,14 @@ def px4_mode_of(custom_mode: int) -> tuple[int, int]:
 
 
 # Default stream rates (Hz) of PX4's onboard and normal MAVLink modes
-# (mavlink_main.cpp), restricted to the messages this vehicle produces. The normal
-# mode's 15 Hz ATTITUDE is sent here as ATTITUDE_QUATERNION (the one attitude message).
+# (mavlink_main.cpp), restricted to the messages this vehicle produces.
 STREAM_PROFILES: dict[str, dict[int, float]] = {
     "onboard": {
         mavlink.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
         mavlink.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
         mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 5.0,
         mavlink.MAVLINK_MSG_ID_HIGHRES_IMU: 50.0,
+        mavlink.MAVLINK_MSG_ID_ATTITUDE: 100.0,
         mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 50.0,
         mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 30.0,
         mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 50.0,
@@ -74,7 +74,7 @@ STREAM_PROFILES: dict[str, dict[int, float]] = {
         mavlink.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
         mavlink.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
         mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0,
-        mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 15.0,
+        mavlink.MAVLINK_MSG_ID_ATTITUDE: 15.0,
         mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 1.0,
         mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 5.0,
         mavlink.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
@@ -82,11 +82,9 @@ STREAM_PROFILES: dict[str, dict[int, float]] = {
     },
 }
 
-SAMPLE_STREAMS = frozenset({mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION})
-"""Streams sent per sensor sample (decimated to the requested interval, never faster than
-the sensor); all others are sent from the state on their own schedule."""
-
-STREAMABLE = frozenset(STREAM_PROFILES["onboard"]) | frozenset(STREAM_PROFILES["normal"])
+STREAMABLE = frozenset(STREAM_PROFILES["onboard"]) | frozenset(STREAM_PROFILES["normal"]) | {
+    mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, mavlink.MAVLINK_MSG_ID_HIGHRES_IMU}
+"""What SET_MESSAGE_INTERVAL can turn on, on either link."""
 
 
 @dataclass(frozen=True)

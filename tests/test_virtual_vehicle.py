@@ -120,9 +120,10 @@ def fly_vehicle(tmp_path):
 
     yield make
     for vehicle, client, gcs in made:
-        vehicle.stop()
+        summary = vehicle.stop()
         client.close()
         gcs.close()
+        assert not summary["counters"]["handler_errors"], summary["counters"].get("last_handler_error")
 
 
 def test_px4_custom_mode_encoding():
