@@ -27,6 +27,7 @@ import collections
 import dataclasses
 import enum
 import json
+import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -208,13 +209,13 @@ class Telemetry:
         self._clock = clock
         self._prefix = config.key_prefix
         self._period = {t: 1.0 / config.rate_hz(t) for t in RATE_LIMITED_TOPICS}
-        self._due = {t: -np.inf for t in RATE_LIMITED_TOPICS}
+        self._due = {t: -math.inf for t in RATE_LIMITED_TOPICS}
         self._queue: collections.deque[tuple[str, Any]] = collections.deque(maxlen=config.queue_size)
         self._stopping = threading.Event()
         self._ready = threading.Event()
         self._thread: threading.Thread | None = None
         # Counters have one writer each: the caller's are touched only by publish (no lock
-        # on the control loop's path), the worker's and Zenoh threads' under the lock.
+        # on the control loop's path), the worker's under the lock (read from any thread).
         self._caller_counts = {"dropped": 0, "decimated": 0}
         self._lock = threading.Lock()
         self._worker_counts = {"published": 0, "dropped": 0, "errors": 0, "queries": 0, "session_opens": 0}
@@ -228,8 +229,10 @@ class Telemetry:
 
         A rate-limited topic whose period has not elapsed is dropped here (``decimated``);
         a full queue drops its oldest entry (``dropped``). The payload is handed over: do
-        not mutate it or its arrays afterwards. Raises ``ValueError`` for a topic not in
-        ``TOPICS`` (a programming error, caught by the first test that publishes it).
+        not mutate it or its arrays afterwards. Meant for one calling thread (the control
+        loop): the queue is safe from any thread, the rate limits and caller-side counters
+        assume one. Raises ``ValueError`` for a topic not in ``TOPICS`` (a programming error,
+        caught by the first test that publishes it).
         """
         period = self._period.get(topic)
         if period is not None:
@@ -252,8 +255,8 @@ class Telemetry:
     def start(self) -> None:
         """Start the worker; it opens the session (retrying every ``reopen_s`` on failure)
         and declares the publishers, the liveliness token and the queryables."""
-        if self._thread is not None:
-            return
+        if self._thread is not None and self._thread.is_alive():
+            return  # running, or abandoned by stop() inside Zenoh and not finished yet
         self._stopping.clear()
         self._set_state("starting", None)
         self._thread = threading.Thread(target=self._run, name="telemetry", daemon=True)
@@ -272,8 +275,8 @@ class Telemetry:
         self._thread.join(self.config.stop_timeout_s)
         if self._thread.is_alive():
             self._set_state("error", f"worker did not stop within {self.config.stop_timeout_s} s")
-        else:
-            self._set_state("stopped", self._error)
+            return
+        self._set_state("stopped", self._error)
         self._thread = None
 
     @property

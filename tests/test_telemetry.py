@@ -285,12 +285,22 @@ def test_ground_sees_remote_vehicles_rate_queries_and_departures():
         assert procs["v1"].poll() is None
         clean_s = time.monotonic() - t_stop
 
-        # SIGKILL: no undeclaration; the link closes (or the 1 s lease expires).
+        # A frozen vehicle (SIGSTOP: the TCP link stays open, nothing is sent) is gone once
+        # the 1 s lease expires; when it resumes, the ground's connect retry brings it back.
+        t_freeze = time.monotonic()
+        procs["v2"].send_signal(signal.SIGSTOP)
+        assert wait_for(lambda: not view.vehicle("agile/v2").alive, 4.0)
+        lease_s = time.monotonic() - t_freeze
+        procs["v2"].send_signal(signal.SIGCONT)
+        assert wait_for(lambda: view.vehicle("agile/v2").alive, 6.0)
+
+        # SIGKILL: no undeclaration; the kernel closes the link.
         t_kill = time.monotonic()
         procs["v2"].kill()
         assert wait_for(lambda: not view.vehicle("agile/v2").alive, 3.0)
         kill_s = time.monotonic() - t_kill
-        print(f"state {rate:.1f} Hz, departure after clean stop {clean_s:.3f} s, after SIGKILL {kill_s:.3f} s")
+        print(f"state {rate:.1f} Hz, departure after clean stop {clean_s:.3f} s, frozen {lease_s:.3f} s, "
+              f"SIGKILL {kill_s:.3f} s")
     finally:
         if view is not None:
             view.stop()
