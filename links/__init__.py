@@ -15,6 +15,9 @@ from .nmea import (
     sentence_type,
 )
 from .serial import SerialConfig, SerialLink
+from .telemetry import (
+    RATE_LIMITED_TOPICS, TOPICS, SessionConfig, Telemetry, TelemetryConfig, encode, open_session, zenoh_config_json5,
+)
 
 __all__ = [
     "frames", "Chunk", "Clock", "Decoder", "Sink",
@@ -24,4 +27,6 @@ __all__ = [
     "MagDecoder", "MagDecoderConfig", "encode_mag_line", "NOMINAL_SIGMA_M", "GnssDecoder", "GnssDecoderConfig",
     "NmeaFramer", "encode_gnss_epoch", "encode_sentence", "nmea_checksum", "sentence_type",
     "SerialConfig", "SerialLink",
+    "RATE_LIMITED_TOPICS", "TOPICS", "SessionConfig", "Telemetry", "TelemetryConfig", "encode", "open_session",
+    "zenoh_config_json5",
 ]
