@@ -12,8 +12,8 @@ incoming datagram, and at least every ``step_s`` (steps of at most one IMU perio
 wire format when it is delivered (at its arrival time): ImuSample → HIGHRES_IMU (FRD,
 ``time_usec`` = FC boot time of the sample's validity; FC boot = simulation start),
 AttitudeSample → ATTITUDE_QUATERNION and ATTITUDE (NED/FRD), GnssFix → one NMEA epoch on the GNSS pty,
-MagSample → one ``$PCMAG`` line on the magnetometer pty (field in sensor axes:
-``mag_axes @ field_FLU``, FRD by default so the link's axis mapping is exercised).
+MagSample → one ``$PCMAG`` line on the magnetometer pty (field in the sensor's axes,
+``mag_axes``: FRD by default, so the link's axis mapping is exercised).
 
 Streams follow PX4's defaults per link and SET_MESSAGE_INTERVAL on that link. HIGHRES_IMU
 in particular is 50 Hz on the companion link and off on the GCS link, as PX4's onboard and
@@ -61,7 +61,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from estimator.measurements import AttitudeSample, GnssFix, ImuSample, MagSample
 from links.frames import enu_to_ned, q_enu_flu_to_ned_frd
-from links.mag import encode_mag_line
+from links.mag import AXES, MagDecoderConfig, encode_mag_line
 from links.nmea import encode_gnss_epoch
 
 from .fc import SP_VZ, FcMode
@@ -73,13 +73,13 @@ from .world import P, Q, V
 FORCE_MAGIC = 21196
 """param2 of ARM_DISARM that skips the checks (PX4's forced arm / disarm)."""
 
-FRD_AXES = ((1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, -1.0))
-
 DEVICES = ("gnss", "mag")
 
 _EPS = 1e-9
 _LATENCY_RING = 1 << 16
 _TRUTH_COLUMNS = 13
+_TAKEOFF_GAIN = 2.0  # 1/s, climb rate per metre still to go (below the FC's vz loop, 4/s)
+_TAKEOFF_TOLERANCE = 0.05  # m
 
 
 @dataclass(frozen=True)
@@ -99,7 +99,9 @@ class VirtualVehicleConfig:
     directory, removed at stop). ``start_position`` ENU m, ``start_yaw`` ENU rad (on the
     ground for z = 0). ``utc_epoch_s``: UNIX UTC time of the simulation start, for the
     NMEA epochs and SYSTEM_TIME (fixed, so a seed replays the same sentences).
-    ``mag_axes``: the magnetometer's mounting, sensor = ``mag_axes @`` body FLU.
+    ``mag_axes``: the magnetometer's mounting in ``MagDecoderConfig.axes`` terms (the sensor
+    axis, with sign, along body forward, left, up); the default is a chip mounted FRD, so a
+    companion must configure the same axes to read it.
     ``truth_out``: .npz written at stop (with a .json of counters and events beside it);
     ``status_out``: JSON with ports and pty paths written once the vehicle is up.
     """
@@ -112,12 +114,13 @@ class VirtualVehicleConfig:
     component_id: int = field(default=1, metadata={"range": (1, 255)})
     gnss_pty: str | None = None
     mag_pty: str | None = None
-    start_position: tuple[float, float, float] = field(default=(0.0, 0.0, 0.0), metadata={"range": (-1e5, 1e5), "unit": "m"})
+    start_position: tuple[float, float, float] = field(default=(0.0, 0.0, 0.0),
+                                                       metadata={"range": (-1e5, 1e5), "unit": "m"})
     start_yaw: float = field(default=0.0, metadata={"range": (-math.pi, math.pi), "unit": "rad"})
     seed: int = field(default=0, metadata={"range": (0, 2**63 - 1)})
     utc_epoch_s: float = field(default=1717243200.0, metadata={"range": (0.0, 4e9), "unit": "s"})
     gnss_talker: str = field(default="GN", metadata={"choices": ("GN", "GP")})
-    mag_axes: tuple[tuple[float, float, float], ...] = field(default=FRD_AXES, metadata={"range": (-1.0, 1.0)})
+    mag_axes: tuple[str, str, str] = field(default=("x", "-y", "-z"), metadata={"choices": AXES})
     # The FC's estimator needs this long after boot before preflight checks pass.
     arm_ready_s: float = field(default=2.0, metadata={"range": (0.0, 600.0), "unit": "s"})
     arm_max_tilt: float = field(default=math.radians(20.0), metadata={"range": (0.0, math.pi), "unit": "rad"})
@@ -137,8 +140,7 @@ class VirtualVehicleConfig:
     faults: tuple[DeviceFault, ...] = ()
 
     def __post_init__(self) -> None:
-        if np.shape(self.mag_axes) != (3, 3):
-            raise ValueError(f"mag_axes must be 3x3, got shape {np.shape(self.mag_axes)}")
+        MagDecoderConfig(axes=self.mag_axes)  # validates the axes
 
 
 def _int(value: float, default: int = -1) -> int:
@@ -172,7 +174,8 @@ class VirtualVehicle:
         self.sim = SimVehicle(sim_config, seed=config.seed, position=config.start_position, yaw=config.start_yaw,
                               hovering=False)
         self._frame = sim_config.gnss.frame
-        self._mag_axes = np.array(config.mag_axes, dtype=float)
+        # body = M @ sensor for the decoder; M is a signed permutation, so sensor = M.T @ body.
+        self._body_to_mag = MagDecoderConfig(axes=config.mag_axes).matrix.T
         self._imu_rate = sim_config.imu.rate_hz
         # (rate, latency) of each sensor: the loop wakes at their arrivals.
         self._arrival_grids = tuple((s.rate_hz, s.latency) for s in (
@@ -415,7 +418,7 @@ class VirtualVehicle:
             self.devices["gnss"].write(data)
             self.counters["gnss_epochs"] += 1
         elif kind is MagSample:
-            self.devices["mag"].write(encode_mag_line(self._mag_axes @ m.field, self._mag_seq))
+            self.devices["mag"].write(encode_mag_line(self._body_to_mag @ m.field, self._mag_seq))
             self._mag_seq += 1
             self.counters["mag_lines"] += 1
 
@@ -526,11 +529,16 @@ class VirtualVehicle:
             elif not self._airborne and cfg.disarm_preflight_s > 0 and t - self._armed_at >= cfg.disarm_preflight_s:
                 self._disarm("no takeoff")
         if self._takeoff_z is not None:
+            # PX4's position controller slows down into the take-off altitude; here a
+            # proportional climb rate for the FC's vertical-speed loop, then hold.
+            remaining = self._takeoff_z - sim.world.state[2]
             if fc.mode != FcMode.HOLD or not fc.armed:
                 self._takeoff_z = None
-            elif sim.world.state[2] >= self._takeoff_z:
+            elif remaining < _TAKEOFF_TOLERANCE:
                 fc.setpoint[SP_VZ] = 0.0
                 self._takeoff_z = None
+            else:
+                fc.setpoint[SP_VZ] = min(cfg.takeoff_speed, _TAKEOFF_GAIN * remaining)
         if fc.armed != self._armed:
             self._armed = fc.armed
             if fc.armed:
@@ -577,11 +585,10 @@ class VirtualVehicle:
             target = float(self._frame.to_enu(np.array([self._home_lla[0], self._home_lla[1], altitude_amsl]))[2])
         else:
             target = float(self._home_p[2]) + self.config.takeoff_altitude
-        fc = self.sim.fc
-        fc.request_hold()
+        # The FC's hold mode tracks the vertical speed in SP_VZ (its LAND uses the same
+        # input); ``_supervise`` sets it until the altitude is reached.
+        self.sim.fc.request_hold()
         self._takeoff_z = target
-        # The FC's hold mode tracks this vertical speed (its LAND uses the same input).
-        fc.setpoint[SP_VZ] = self.config.takeoff_speed
 
     # -------------------------------------------------------- incoming MAVLink
 
@@ -859,6 +866,8 @@ class VirtualVehicle:
     def _request(self, fn: Callable[[str], None], device: str) -> None:
         if device not in self.devices:
             raise ValueError(f"unknown device {device!r}: one of {', '.join(DEVICES)}")
+        if self._closed:
+            return
         if self._running:
             self._requests.put((fn, device))
         else:
@@ -958,7 +967,8 @@ def run_vehicle(sim_config: SimConfig, config: VirtualVehicleConfig, stop: threa
 def add_vehicle_arguments(parser: argparse.ArgumentParser) -> None:
     """Command-line options that override a ``VirtualVehicleConfig`` (see ``config_from_args``)."""
     parser.add_argument("--companion-port", type=int, default=None, help="UDP port the companion listens on (14540)")
-    parser.add_argument("--companion-local-port", type=int, default=None, help="vehicle's own port of that link (14580)")
+    parser.add_argument("--companion-local-port", type=int, default=None,
+                        help="vehicle's own port of that link (14580)")
     parser.add_argument("--gcs-port", type=int, default=None, help="UDP port a GCS listens on (14550)")
     parser.add_argument("--gcs-local-port", type=int, default=None, help="vehicle's own port of that link (18570)")
     parser.add_argument("--gnss-pty", default=None, metavar="PATH", help="symlink path of the GNSS pty")
@@ -969,7 +979,8 @@ def add_vehicle_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
 
 
-def config_from_args(args: argparse.Namespace, base: VirtualVehicleConfig = VirtualVehicleConfig()) -> VirtualVehicleConfig:
+def config_from_args(args: argparse.Namespace,
+                     base: VirtualVehicleConfig = VirtualVehicleConfig()) -> VirtualVehicleConfig:
     """``base`` with the options of ``add_vehicle_arguments`` that were given."""
     def port(cfg: MavlinkPortConfig, remote, local) -> MavlinkPortConfig:
         changes = {k: v for k, v in (("remote_port", remote), ("local_port", local)) if v is not None}
@@ -995,7 +1006,8 @@ def main(argv: list[str] | None = None) -> int:
     summary = run_vehicle(SimConfig(), config_from_args(args), duration_s=args.duration)
     pacing = summary["pacing"]
     print(f"stopped after {pacing['sim_s']:.1f} s: cpu {100 * pacing.get('cpu_fraction', 0):.1f} %, "
-          f"IMU lateness p99 {pacing['imu_lateness_p99_ms'] or 0:.2f} ms, max {pacing['imu_lateness_max_ms'] or 0:.2f} ms")
+          f"IMU lateness p99 {pacing['imu_lateness_p99_ms'] or 0:.2f} ms, "
+          f"max {pacing['imu_lateness_max_ms'] or 0:.2f} ms")
     return 0
 
 

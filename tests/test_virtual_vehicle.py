@@ -25,6 +25,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from estimator import quaternion as quat
 from links.frames import q_enu_flu_to_ned_frd
+from links.mag import MagDecoderConfig
 from links.nmea import nmea_checksum
 from sitl import SimConfig, hover_throttle
 from sitl.fc import FcMode
@@ -132,14 +133,16 @@ def test_px4_custom_mode_encoding():
 
 
 def test_config_loads_from_toml_tables():
-    from companion.config import build
+    from companion.config import ConfigError, build
 
     table = {"companion": {"remote_port": 14541}, "faults": [{"device": "mag", "at_s": 3.0, "duration_s": 1.5}],
-             "mag_axes": [[0, 1, 0], [1, 0, 0], [0, 0, -1]]}
+             "mag_axes": ["y", "x", "-z"]}
     config = build(VirtualVehicleConfig, table, "test")
     assert config.companion.remote_port == 14541 and config.companion.local_port == 14580
     assert config.gcs.remote_port == 14550 and config.gcs.profile == "normal"
     assert config.faults == (DeviceFault("mag", 3.0, 1.5),)
+    with pytest.raises(ConfigError):
+        build(VirtualVehicleConfig, {"mag_axes": ["x", "x", "z"]}, "test")
 
 
 def test_heartbeat_and_autopilot_version(fly_vehicle):
@@ -280,6 +283,26 @@ def test_climb_then_offboard_loss_failsafe_lands_and_disarms(fly_vehicle, tmp_pa
     assert summary["counters"]["setpoints"] > 50
 
 
+def test_takeoff_and_land_commands(fly_vehicle):
+    vehicle, client = fly_vehicle()
+    assert client.command(mavlink.MAV_CMD_NAV_TAKEOFF, *[math.nan] * 7) == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+    client.wait("SYS_STATUS", cond=lambda m: m.onboard_control_sensors_health & mavlink.MAV_SYS_STATUS_PREARM_CHECK)
+    assert client.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0) == mavlink.MAV_RESULT_ACCEPTED
+    home = client.wait("HOME_POSITION", timeout=3.0)
+    # Take-off altitude AMSL (what MAVSDK sends): 1.5 m above home.
+    target_alt = home.altitude * 1e-3 + 1.5
+    assert client.command(mavlink.MAV_CMD_NAV_TAKEOFF, *[math.nan] * 6, target_alt) == mavlink.MAV_RESULT_ACCEPTED
+    client.wait("HEARTBEAT", cond=lambda m: px4_mode_of(m.custom_mode) == (Px4MainMode.AUTO, Px4AutoMode.TAKEOFF))
+    client.wait("EXTENDED_SYS_STATE", timeout=2.0, cond=lambda m: m.landed_state == mavlink.MAV_LANDED_STATE_TAKEOFF)
+    client.wait("HEARTBEAT", timeout=5.0,
+                cond=lambda m: px4_mode_of(m.custom_mode) == (Px4MainMode.AUTO, Px4AutoMode.LOITER))
+    client.collect(0.5)
+    position = client.wait("GLOBAL_POSITION_INT")
+    assert position.relative_alt * 1e-3 == pytest.approx(1.5, abs=0.15)  # holding there
+    assert client.command(mavlink.MAV_CMD_NAV_LAND) == mavlink.MAV_RESULT_ACCEPTED
+    client.wait("HEARTBEAT", timeout=8.0, cond=lambda m: not m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+
+
 def _read_lines(port: serial.Serial, prefix: bytes, n: int, timeout: float = 5.0) -> list[bytes]:
     end = time.monotonic() + timeout
     buf, lines = b"", []
@@ -314,8 +337,11 @@ def test_nmea_and_magnetometer_lines_on_the_ptys(fly_vehicle):
         body, checksum = line[1:].decode().split("*")
         assert checksum == nmea_checksum(body)
         fields.append([float(v) for v in body.split(",")[2:5]])
-    # The sensor is mounted FRD: y and z flipped with respect to the body FLU field.
+    # The sensor is mounted FRD: y and z flipped with respect to the body FLU field, which the
+    # companion's decoder configured with the same axes undoes.
     assert np.mean(fields, axis=0) == pytest.approx(expected_flu * [1.0, -1.0, -1.0], abs=0.12)
+    body = MagDecoderConfig(axes=vehicle.config.mag_axes).matrix @ np.mean(fields, axis=0)
+    assert body == pytest.approx(expected_flu, abs=0.12)
 
 
 def test_unplug_and_replug_gnss(fly_vehicle):
