@@ -142,6 +142,12 @@ class NmeaFramer:
     dropped (``too_long``): NMEA 0183 allows 82 but real receivers exceed it (u-blox
     ``PUBX,03`` is ~20 characters per tracked satellite), and the bound keeps the
     buffer small whatever arrives. The output is the same however the stream is chunked.
+
+    Every byte fed is accounted for: ``fed = Σ len(sentence returned) + rejected_bytes +
+    dropped_bytes + CR/LF bytes + buffered``, where ``rejected_bytes`` are the bytes of
+    complete ``$…*hh`` runs refused for their checksum (``bad_checksum``) and CR/LF never
+    belong to a sentence or to the buffer. Each ``$`` fed ends up counted exactly once:
+    as a sentence, ``bad_checksum``, ``too_long``, ``unterminated`` or still buffered.
     """
 
     def __init__(self, max_length: int = 1024) -> None:
@@ -149,7 +155,14 @@ class NmeaFramer:
         self._buf = bytearray()
         self.counters: dict[str, int] = {
             "sentences": 0, "bad_checksum": 0, "dropped_bytes": 0, "too_long": 0, "unterminated": 0,
+            "rejected_bytes": 0,
         }
+
+    @property
+    def buffered(self) -> int:
+        """Bytes held back: the start of a sentence waiting for its end (at most
+        ``max_length + 3``)."""
+        return len(self._buf)
 
     def _drop(self, start: int, end: int) -> None:
         b = self._buf
@@ -189,6 +202,7 @@ class NmeaFramer:
                 out.append(f"${body}*{buf[j + 1 : j + 3].decode('ascii')}")
             else:
                 c["bad_checksum"] += 1
+                c["rejected_bytes"] += j + 3 - s
             i = j + 3
         del buf[:i]
         return out
