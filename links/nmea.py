@@ -169,7 +169,8 @@ class NmeaFramer:
         self.counters["dropped_bytes"] += end - start - b.count(b"\r", start, end) - b.count(b"\n", start, end)
 
     def feed(self, data: bytes) -> list[str]:
-        """Valid sentences completed by ``data``, in order, as ``$body*hh`` text."""
+        """Valid sentences completed by ``data``, in order, as ``$body*HH`` text (checksum in
+        upper case)."""
         buf = self._buf
         buf += data
         out: list[str] = []
@@ -197,9 +198,12 @@ class NmeaFramer:
                 i = j
                 continue
             body = buf[s + 1 : j].decode("ascii")
-            if nmea_checksum(body) == buf[j + 1 : j + 3].decode("ascii").upper():
+            checksum = nmea_checksum(body)
+            if checksum == buf[j + 1 : j + 3].decode("ascii").upper():
                 c["sentences"] += 1
-                out.append(f"${body}*{buf[j + 1 : j + 3].decode('ascii')}")
+                # Lower-case hex is accepted but written back in upper case: a bit flip
+                # that changed only a checksum letter's case leaves the sentence intact.
+                out.append(f"${body}*{checksum}")
             else:
                 c["bad_checksum"] += 1
                 c["rejected_bytes"] += j + 3 - s

@@ -182,3 +182,9 @@ def test_every_byte_and_every_dollar_is_accounted_for():
     assert c["bad_checksum"] == 1 and c["rejected_bytes"] == len(bad) - 2
     assert c["too_long"] == 1 and c["unterminated"] == 2 and framer.buffered == len(b"$GNVTG,1")
     check_accounting(stream, out, framer)
+
+
+def test_a_checksum_letter_in_lower_case_gives_back_the_sentence_as_sent():
+    # A real F9P sentence; bit 5 of the last checksum letter flipped on the wire.
+    sent = b"$GNVTG,,T,,M,0.025,N,0.045,K,A*3B"
+    assert NmeaFramer().feed(sent[:-1] + b"b\r\n") == [sent.decode()]
