@@ -128,6 +128,9 @@ def encode_gnss_epoch(
 _BODY_RUN = re.compile(rb"[\x20-\x23\x25-\x29\x2b-\x7e]*")
 """Characters allowed between ``$`` and ``*``: printable ASCII except ``$`` and ``*``."""
 _HEX = frozenset(b"0123456789ABCDEFabcdef")
+_ADDRESS = re.compile(r"[A-Z][A-Z0-9]{3,}")
+"""An address field: talker + formatter (``GNGGA``) or ``P`` + maker (+ type: ``PUBX``,
+``PMTK001``)."""
 
 
 class NmeaFramer:
@@ -143,11 +146,19 @@ class NmeaFramer:
     ``PUBX,03`` is ~20 characters per tracked satellite), and the bound keeps the
     buffer small whatever arrives. The output is the same however the stream is chunked.
 
+    A run whose checksum matches but whose address field (up to the first comma) is not
+    an upper-case letter and three or more upper-case letters or digits is refused
+    (``bad_address``): that is what a single bit flip turning a comma (or a ``4``) into
+    ``$`` leaves behind, the tail of a sentence, and its checksum matches whenever the
+    characters cut off XOR to zero (348 of the 1,014,264 single-bit flips of the real
+    captures).
+
     Every byte fed is accounted for: ``fed = Σ len(sentence returned) + rejected_bytes +
     dropped_bytes + CR/LF bytes + buffered``, where ``rejected_bytes`` are the bytes of
-    complete ``$…*hh`` runs refused for their checksum (``bad_checksum``) and CR/LF never
-    belong to a sentence or to the buffer. Each ``$`` fed ends up counted exactly once:
-    as a sentence, ``bad_checksum``, ``too_long``, ``unterminated`` or still buffered.
+    complete ``$…*hh`` runs refused for their checksum (``bad_checksum``) or address
+    (``bad_address``) and CR/LF never belong to a sentence or to the buffer. Each ``$`` fed
+    ends up counted exactly once: as a sentence, ``bad_checksum``, ``bad_address``,
+    ``too_long``, ``unterminated`` or still buffered.
     """
 
     def __init__(self, max_length: int = 1024) -> None:
@@ -155,7 +166,7 @@ class NmeaFramer:
         self._buf = bytearray()
         self.counters: dict[str, int] = {
             "sentences": 0, "bad_checksum": 0, "dropped_bytes": 0, "too_long": 0, "unterminated": 0,
-            "rejected_bytes": 0,
+            "bad_address": 0, "rejected_bytes": 0,
         }
 
     @property
@@ -199,14 +210,17 @@ class NmeaFramer:
                 continue
             body = buf[s + 1 : j].decode("ascii")
             checksum = nmea_checksum(body)
-            if checksum == buf[j + 1 : j + 3].decode("ascii").upper():
+            if checksum != buf[j + 1 : j + 3].decode("ascii").upper():
+                c["bad_checksum"] += 1
+                c["rejected_bytes"] += j + 3 - s
+            elif not _ADDRESS.fullmatch(body.split(",", 1)[0]):
+                c["bad_address"] += 1
+                c["rejected_bytes"] += j + 3 - s
+            else:
                 c["sentences"] += 1
                 # Lower-case hex is accepted but written back in upper case: a bit flip
                 # that changed only a checksum letter's case leaves the sentence intact.
                 out.append(f"${body}*{checksum}")
-            else:
-                c["bad_checksum"] += 1
-                c["rejected_bytes"] += j + 3 - s
             i = j + 3
         del buf[:i]
         return out

@@ -188,3 +188,16 @@ def test_a_checksum_letter_in_lower_case_gives_back_the_sentence_as_sent():
     # A real F9P sentence; bit 5 of the last checksum letter flipped on the wire.
     sent = b"$GNVTG,,T,,M,0.025,N,0.045,K,A*3B"
     assert NmeaFramer().feed(sent[:-1] + b"b\r\n") == [sent.decode()]
+
+
+def test_the_tail_left_by_a_comma_flipped_into_a_dollar_is_refused():
+    # A real F9P sentence with one bit flipped (',' 0x2C -> '$' 0x24): the characters cut
+    # off XOR to zero, so the tail carries a matching checksum.
+    sent = b"$GNRMC,003956.00,A,4552.65403,S,17030.00668,E,0.025,,120419,,,A,V*07"
+    flipped = sent.replace(b"4552.65403,S", b"4552.65$03,S")
+    assert nmea_checksum(flipped[flipped.index(b"$", 1) + 1 : -3].decode()) == "07"
+    framer = NmeaFramer()
+    stream = flipped + b"\r\n" + encode_sentence("03,S") + encode_sentence("gpgga,1") + encode_sentence("GN,1")
+    assert framer.feed(stream) == []
+    assert framer.counters["bad_address"] == 3 + 1 and framer.counters["unterminated"] == 1
+    check_accounting(stream, [], framer)
