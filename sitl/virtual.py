@@ -181,20 +181,23 @@ class VirtualVehicle:
         self._arrival_grids = tuple((s.rate_hz, s.latency) for s in (
             sim_config.imu, sim_config.attitude, sim_config.gnss, sim_config.mag))
         self._state_due = 0.0
-        self._links = [
-            MavlinkEndpoint("companion", config.companion, config.system_id, config.component_id),
-            MavlinkEndpoint("gcs", config.gcs, config.system_id, config.component_id),
-        ]
+        self._links: list[MavlinkEndpoint] = []
         self._tmpdir: Path | None = None
         self.devices: dict[str, PtyDevice] = {}
-        for name, path in (("gnss", config.gnss_pty), ("mag", config.mag_pty)):
-            if path is None:
-                if self._tmpdir is None:
-                    self._tmpdir = Path(tempfile.mkdtemp(prefix="virtual-vehicle-"))
-                path = self._tmpdir / name
-            device = PtyDevice(name, Path(path))
-            device.plug()
-            self.devices[name] = device
+        try:
+            for name, port in (("companion", config.companion), ("gcs", config.gcs)):
+                self._links.append(MavlinkEndpoint(name, port, config.system_id, config.component_id))
+            for name, path in (("gnss", config.gnss_pty), ("mag", config.mag_pty)):
+                if path is None:
+                    if self._tmpdir is None:
+                        self._tmpdir = Path(tempfile.mkdtemp(prefix="virtual-vehicle-"))
+                    path = self._tmpdir / name
+                self.devices[name] = PtyDevice(name, Path(path))
+                self.devices[name].plug()
+        except BaseException:
+            # A port in use or a path taken: give back what was already opened.
+            self._release()
+            raise
         self._faults: list[tuple[float, str, str]] = sorted(
             [(f.at_s, "unplug", f.device) for f in config.faults]
             + [(f.at_s + f.duration_s, "replug", f.device) for f in config.faults]
@@ -913,6 +916,9 @@ class VirtualVehicle:
             np.savez(tmp, **self.truth_log())
             os.replace(tmp, path)
             path.with_suffix(".json").write_text(json.dumps(self.summary, indent=1, default=str))
+        self._release()
+
+    def _release(self) -> None:
         for link in self._links:
             link.close()
         for device in self.devices.values():
