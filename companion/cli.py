@@ -1,4 +1,4 @@
-"""The ``companion`` command line: experiments, tools and (later) the service itself."""
+"""The ``companion`` command line: the service, the loopback flight, experiments and tools."""
 from __future__ import annotations
 
 import argparse
@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 from offboard import export_csv, trajectory_statistics
+from sitl.virtual import add_vehicle_arguments
 
 from . import experiments, sweep
 from .config import ConfigError
@@ -91,7 +92,90 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="estimator, lockstep and MPC timing")
     p.add_argument("--seconds", type=float, default=20.0)
     p.add_argument("--json", action="store_true")
+
+    p = sub.add_parser("run", help="the service on the vehicle")
+    p.add_argument("--config", action="append", default=[], type=Path, help="site TOML merged over config/companion.toml")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override, e.g. mission.start=auto")
+    p.add_argument("--check-config", action="store_true", help="validate, print the effective configuration, exit")
+    p.add_argument("--record", type=Path, default=None, metavar="FILE.mcap", help="record here (default: [recording] path)")
+    p.add_argument("--summary", type=Path, default=None, metavar="FILE.json", help="write the exit summary here")
+    p.add_argument("--json", action="store_true", help="print the exit summary as JSON")
+
+    p = sub.add_parser("sitl", help="loopback flight: virtual vehicle + service processes on real links")
+    p.add_argument("--trajectory", default="race", help="hover, line, race, circle or a CSV file (rpg format)")
+    p.add_argument("--mode", type=int, default=1)
+    p.add_argument("--delay", type=float, default=0.0, help="GNSS latency in seconds (compensated)")
+    p.add_argument("--noise", action="append", default=[], metavar="KEY=VALUE", help="sensor override ([sim] keys)")
+    p.add_argument("--vehicle-only", action="store_true", help="run only the virtual vehicle until interrupted")
+    p.add_argument("--vehicle-config", type=Path, default=None, metavar="FILE",
+                   help="TOML with a [virtual] table merged over config/virtual.toml")
+    add_vehicle_arguments(p)
+    p.add_argument("--keep", type=Path, default=None, metavar="DIR", help="keep the run's files (recording, truth) here")
+    p.add_argument("--timeout", type=float, default=None, help="give up after this many seconds")
+    p.add_argument("--json", action="store_true")
+
+    p = sub.add_parser("inspect", help="summary of a capture: NMEA log, MAVLink tlog, recording")
+    p.add_argument("path", type=Path)
+    p.add_argument("--json", action="store_true")
+
+    p = sub.add_parser("replay", help="the estimator over a recording, compared with the recorded estimates")
+    p.add_argument("path", type=Path)
+    p.add_argument("--json", action="store_true")
+
+    p = sub.add_parser("ground", help="ground-station view of Zenoh telemetry")
+    p.add_argument("--config", action="append", default=[], type=Path, help="TOML with a [ground] table")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="e.g. tcp/192.168.1.10:7447")
+    p.add_argument("--pattern", default=None, help="vehicle key expression (default agile/*)")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    p.add_argument("--json", action="store_true", help="JSON lines instead of the table")
     return parser
+
+
+def _run(args) -> int:
+    from .service import check_config, load_service_settings, run_service
+
+    settings, table = load_service_settings(args.config, args.set)
+    if args.check_config:
+        print(to_json(check_config(settings)))
+        return 0
+    traj = experiments.load_trajectory(settings.mission.trajectory, settings.mission.mode)
+    status = run_service(settings, table, traj, recording_path=args.record)
+    if args.summary is not None:
+        args.summary.write_text(to_json(status))
+    if args.json:
+        print(to_json(status))
+    return 0 if status["phase"] == "done" else 1
+
+
+def _replay(args) -> int:
+    from .recording import recording_metadata, replay
+    from .service import make_decoders, make_estimator, settings_from_table
+
+    meta = recording_metadata(args.path)
+    if "config" not in meta:
+        raise ValueError(f"{args.path}: no service configuration in this recording")
+    settings = settings_from_table(meta["config"], f"{args.path} (recorded configuration)")
+    summary = replay(args.path, make_decoders(settings), make_estimator(settings)).summary()
+    if args.json:
+        print(to_json(summary))
+    else:
+        for k, v in summary.items():
+            print(f"{k:28s}{v}")
+    return 0 if summary.get("identical") else 1
+
+
+def _ground(args) -> int:
+    from .config import build, load_toml, merge
+    from .ground import GroundConfig, run_ground
+
+    table: dict = {}
+    for f in args.config:
+        table = merge(table, load_toml(f).get("ground", {}))
+    if args.connect:
+        table = merge(table, {"session": {"connect": args.connect, "multicast_scouting": False}})
+    if args.pattern:
+        table["pattern"] = args.pattern
+    return run_ground(build(GroundConfig, table, "ground", "ground"), args.duration, args.json)
 
 
 def _print_result(result: dict, args, title: str, prefixes: list[str], benchmark: dict | None = None) -> None:
@@ -160,6 +244,21 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "sweep":
             summary, plan = sweep.run_sweep(args.scenario, sweep.FlightSpec.from_args(args), args.steps, args.jobs)
             print(to_json(summary) if args.json else sweep.sweep_table(summary, plan))
+        elif args.command == "run":
+            return _run(args)
+        elif args.command == "sitl":
+            from .loopback import run_sitl_command
+
+            return run_sitl_command(args)
+        elif args.command == "inspect":
+            from .inspect import format_inspect, inspect_path
+
+            summary = inspect_path(args.path)
+            print(to_json(summary) if args.json else format_inspect(summary))
+        elif args.command == "replay":
+            return _replay(args)
+        elif args.command == "ground":
+            return _ground(args)
         elif args.command == "bench":
             result = experiments.run_bench(args.seconds)
             if args.json:

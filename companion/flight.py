@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from estimator import FixQuality, NavState
-from offboard import TimeAllocation, Trajectory, plan_min_snap
+from offboard import ChainedTrajectory, TimeAllocation, Trajectory, climb_settle_fly, plan_min_snap
 
 
 class Phase(enum.Enum):
@@ -140,6 +140,9 @@ class FlightDirector:
         self.trajectory_t0: float | None = None
         self.failsafe_reason: str | None = None
         self.takeoff: Trajectory | None = None
+        # Take-off, settle and the trajectory as one, on one clock from the take-off.
+        self.flight: ChainedTrajectory | None = None
+        self._flight_t0 = 0.0
         self._stream_t0: float | None = None
         self._last_command_t = -math.inf
         self._degraded_since: float | None = None
@@ -196,23 +199,17 @@ class FlightDirector:
             if t - self._stream_t0 >= m.stream_before_offboard_s and self._retry(t):
                 commands = ("start_offboard",) if o.fc_armed else ("arm",)
             return Decision(self.phase, idle=True, commands=commands)
-        if self.phase == Phase.TAKEOFF:
-            tau = t - self.phase_t
-            if tau >= self.takeoff.duration + m.settle_s:
-                self.trajectory_t0 = t
-                self._to(t, Phase.FLYING, "at the start")
-                return Decision(Phase.FLYING, track=(self.trajectory, 0.0), event=("flying", {"t0": t}))
-            return Decision(self.phase, track=(self.takeoff, tau))
-        if self.phase == Phase.FLYING:
-            tau = t - self.trajectory_t0
-            if tau >= self.trajectory.duration:
-                self._to(t, Phase.HOVERING, "trajectory complete")
-            return Decision(self.phase, track=(self.trajectory, tau))
-        if self.phase == Phase.HOVERING:
-            if t - self.phase_t >= m.hover_after_s:
+        if self.phase in FLYING_PHASES:
+            tau = t - self._flight_t0
+            event = None
+            if self.phase == Phase.TAKEOFF and t >= self.trajectory_t0:
+                event = self._to(t, Phase.FLYING, "at the start", t0=self.trajectory_t0).event
+            elif self.phase == Phase.FLYING and tau >= self.flight.duration:
+                event = self._to(t, Phase.HOVERING, "trajectory complete").event
+            elif self.phase == Phase.HOVERING and t - self.phase_t >= m.hover_after_s:
                 d = self._to(t, Phase.LANDING, "hovered")
                 return Decision(Phase.LANDING, commands=("land",), event=d.event)
-            return Decision(self.phase, track=(self.trajectory, t - self.trajectory_t0))
+            return Decision(self.phase, track=(self.flight, tau), event=event)
         if self.phase == Phase.LANDING:
             if not o.fc_armed:
                 return self._to(t, Phase.DONE, "disarmed")
@@ -223,8 +220,12 @@ class FlightDirector:
         start = self.trajectory.sample(0.0)
         s = o.state
         self.takeoff = takeoff_trajectory(s.p, start.p[0], float(start.yaw[0]), self.mission)
+        self.flight = climb_settle_fly(self.takeoff, self.mission.settle_s, self.trajectory)
+        self._flight_t0 = o.t
+        # Exact, not the first tick after it: tracking is scored on this clock.
+        self.trajectory_t0 = o.t + self.flight.start_of(2)
         d = self._to(o.t, Phase.TAKEOFF, reason, takeoff_s=self.takeoff.duration)
-        return Decision(Phase.TAKEOFF, track=(self.takeoff, 0.0), event=d.event)
+        return Decision(Phase.TAKEOFF, track=(self.flight, 0.0), event=d.event)
 
     def _check_flight(self, o: Observation) -> tuple[str, str] | None:
         f, t = self.failsafe, o.t
@@ -249,15 +250,10 @@ class FlightDirector:
             self._degraded_since = None
         if o.consecutive_fallbacks > f.fallback_ticks_max:
             return "land", "controller on fallback too long"
-        ref = self._reference_position(t)
-        if ref is not None and float(np.linalg.norm(s.p - ref)) > f.tracking_error_max_m:
+        if float(np.linalg.norm(s.p - self._reference_position(t))) > f.tracking_error_max_m:
             return "land", "tracking error too large"
         return None
 
-    def _reference_position(self, t: float) -> np.ndarray | None:
-        if self.phase == Phase.TAKEOFF:
-            return self.takeoff.sample(min(t - self.phase_t, self.takeoff.duration)).p[0]
-        if self.phase in (Phase.FLYING, Phase.HOVERING):
-            return self.trajectory.sample(min(t - self.trajectory_t0, self.trajectory.duration)).p[0]
-        return None
+    def _reference_position(self, t: float) -> np.ndarray:
+        return self.flight.sample(t - self._flight_t0).p[0]
 

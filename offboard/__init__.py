@@ -13,13 +13,14 @@ from .geometric import GeometricConfig, GeometricController
 from .thrust_model import ThrustModel
 
 __all__ += ["Controller", "RateCommand", "GeometricConfig", "GeometricController", "ThrustModel"]
+from .chain import ChainedTrajectory, climb_settle_fly
 from .csvtraj import SampledTrajectory, export_csv, load_csv
 from .flatness import reference_from_flat, twist_yaw
 from .library import TRAJECTORY_NAMES, CircleTrajectory, HoverTrajectory, LibraryConfig, make_trajectory
 from .polynomial import PolynomialTrajectory, TimeAllocation, min_snap_coefficients, plan_min_snap
 from .stats import trajectory_statistics
 
-__all__ += ["SampledTrajectory", "export_csv", "load_csv", "reference_from_flat", "twist_yaw", "TRAJECTORY_NAMES", "CircleTrajectory", "HoverTrajectory", "LibraryConfig", "make_trajectory", "PolynomialTrajectory", "TimeAllocation", "min_snap_coefficients", "plan_min_snap", "trajectory_statistics"]
+__all__ += ["ChainedTrajectory", "climb_settle_fly", "SampledTrajectory", "export_csv", "load_csv", "reference_from_flat", "twist_yaw", "TRAJECTORY_NAMES", "CircleTrajectory", "HoverTrajectory", "LibraryConfig", "make_trajectory", "PolynomialTrajectory", "TimeAllocation", "min_snap_coefficients", "plan_min_snap", "trajectory_statistics"]
 from . import library
 from .pilot import Pilot, PilotCommand, PilotConfig
 

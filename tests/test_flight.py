@@ -66,14 +66,17 @@ def test_phases_in_order_with_auto_start():
 def test_takeoff_climbs_from_the_ground_to_the_start_then_flies_the_trajectory():
     d = _director()
     t, _ = _fly_to(d, Phase.TAKEOFF)
-    dec = d.step(_obs(t, armed=True, offboard=True))
-    traj, tau = dec.track
-    assert traj is d.takeoff and tau == pytest.approx(0.01, abs=0.02)
+    t_takeoff = d.phase_t
     np.testing.assert_allclose(d.takeoff.sample(0.0).p[0], [0, 0, 0], atol=1e-9)
     np.testing.assert_allclose(d.takeoff.sample(d.takeoff.duration).p[0], [0, 0, 1.0], atol=1e-9)
-    t_end = t + d.takeoff.duration + MISSION.settle_s + 0.02
-    dec = d.step(_obs(t_end, armed=True, offboard=True, state=_state(p=(0, 0, 1.0))))
-    assert d.phase == Phase.FLYING and dec.track[0] is TRAJ and dec.track[1] == 0.0
+    assert d.trajectory_t0 == pytest.approx(t_takeoff + d.takeoff.duration + MISSION.settle_s)
+    dec = d.step(_obs(t, armed=True, offboard=True))
+    flight, tau = dec.track
+    assert tau == pytest.approx(t - t_takeoff)
+    # One reference for the whole flight: at trajectory time 0 it is the trajectory's start.
+    np.testing.assert_allclose(flight.sample(d.trajectory_t0 - t_takeoff).p[0], TRAJ.sample(0.0).p[0], atol=1e-9)
+    dec = d.step(_obs(d.trajectory_t0 + 0.005, armed=True, offboard=True, state=_state(p=(0, 0, 1.0))))
+    assert d.phase == Phase.FLYING and dec.event[0] == "flying"
 
 
 def test_rc_start_streams_idle_and_waits_for_the_pilot():

@@ -1,0 +1,292 @@
+"""``companion sitl``: the loopback flight — the virtual vehicle and the service as two
+processes on their real links (MAVLink over UDP, NMEA and magnetometer lines over
+pseudo-terminals, Zenoh telemetry), in real time.
+
+The orchestrator picks free ports and a run directory, writes the service's configuration
+overlay (where the vehicle's ports and ptys are), starts the vehicle, then the service,
+waits for the service to finish its flight, stops the vehicle, and scores the run from
+what the two processes left behind: the vehicle's truth log, the service's recording
+(estimates) and its exit summary (trajectory start time, latency, events). Both processes
+stamp with CLOCK_MONOTONIC, which Linux shares across processes, so their times compare
+directly.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from sitl.metrics import pose_errors
+
+from .recording import EstimateRecord, read_recording
+
+
+@dataclass(frozen=True)
+class LoopbackRun:
+    """Where one loopback flight keeps its files."""
+
+    directory: Path
+
+    @property
+    def truth(self) -> Path:
+        return self.directory / "truth.npz"
+
+    @property
+    def recording(self) -> Path:
+        return self.directory / "flight.mcap"
+
+    @property
+    def summary(self) -> Path:
+        return self.directory / "service.json"
+
+    @property
+    def service_config(self) -> Path:
+        return self.directory / "service.toml"
+
+    @property
+    def vehicle_config(self) -> Path:
+        return self.directory / "vehicle.toml"
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def free_tcp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _interp_rows(t_query: np.ndarray, t: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    return np.stack([np.interp(t_query, t, rows[:, j]) for j in range(rows.shape[1])], axis=1)
+
+
+def _interp_quat(t_query: np.ndarray, t: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Normalised linear interpolation of (N, 4) quaternions with signs made continuous;
+    at 100 Hz truth the chord error is far below the attitude errors scored."""
+    q = q.copy()
+    flip = np.cumsum(np.r_[0, np.sum(q[1:] * q[:-1], axis=1) < 0]) % 2 == 1
+    q[flip] *= -1
+    out = _interp_rows(t_query, t, q)
+    return out / np.linalg.norm(out, axis=1, keepdims=True)
+
+
+def score(trajectory, truth: dict, t0: float | None, estimates: list[EstimateRecord]) -> dict:
+    """Tracking (truth vs reference over [0, duration] from the service's start ``t0``) and
+    estimation (recorded estimates vs truth) with the DESIGN.md keys."""
+    out: dict = {"completed": False}
+    t, p, q = truth["t"], truth["p"], truth["q"]
+    if t0 is not None:
+        tau = t - t0
+        inside = (tau >= 0.0) & (tau <= trajectory.duration)
+        out["completed"] = bool(inside.any() and tau[inside][-1] >= trajectory.duration - 0.05)
+        if inside.any():
+            ref = trajectory.sample(tau[inside])
+            out.update(pose_errors(p[inside], q[inside], ref.p, ref.q, "tracking"))
+    if estimates:
+        te = np.array([e.t for e in estimates])
+        ok = (te >= t[0]) & (te <= t[-1])
+        if t0 is not None:
+            ok &= (te >= t0) & (te <= t0 + trajectory.duration)
+        if ok.any():
+            ep = np.array([e.p for e in estimates])[ok]
+            eq = np.array([e.q for e in estimates])[ok]
+            out.update(pose_errors(ep, eq, _interp_rows(te[ok], t, p), _interp_quat(te[ok], t, q), "estimation"))
+    return out
+
+
+def load_estimates(path: Path) -> list[EstimateRecord]:
+    return [r for r in read_recording(path) if isinstance(r, EstimateRecord)]
+
+
+def _wait_for(path: Path, deadline: float, proc: subprocess.Popen) -> None:
+    while not path.exists():
+        if proc.poll() is not None:
+            raise RuntimeError(f"process exited with {proc.returncode} before {path.name} appeared")
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"{path} did not appear")
+        time.sleep(0.05)
+
+
+def _stop(proc: subprocess.Popen, timeout: float = 10.0) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5.0)
+
+
+VIRTUAL_FILE = "virtual.toml"
+
+
+def load_virtual_config(extra: Path | None = None):
+    """``[virtual]`` of ``config/virtual.toml`` merged with ``extra``'s, validated."""
+    from sitl.virtual import VirtualVehicleConfig
+
+    from .config import CONFIG_DIR, build, load_toml, merge
+
+    table = load_toml(CONFIG_DIR / VIRTUAL_FILE).get("virtual", {})
+    source = str(CONFIG_DIR / VIRTUAL_FILE)
+    if extra is not None:
+        table, source = merge(table, load_toml(extra).get("virtual", {})), str(extra)
+    return build(VirtualVehicleConfig, table, source, "virtual")
+
+
+def _sim_config(args):
+    from .experiments import load_settings
+
+    sim = load_settings(sim_overrides=list(args.noise) + [f"gnss.latency={args.delay}"]).sim
+    return sim
+
+
+def run_vehicle_command(args) -> int:
+    """``companion sitl --vehicle-only``: the virtual vehicle with the project's configuration."""
+    from sitl.virtual import config_from_args, run_vehicle
+
+    config = config_from_args(args, load_virtual_config(args.vehicle_config))
+    summary = run_vehicle(_sim_config(args), config, duration_s=args.duration)
+    pacing = summary["pacing"]
+    print(f"stopped after {pacing['sim_s']:.1f} s: IMU lateness p99 {pacing['imu_lateness_p99_ms'] or 0:.2f} ms")
+    return 0
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    return repr(float(v)) if isinstance(v, float) else str(v)
+
+
+def write_toml(path: Path, tables: dict[str, dict]) -> None:
+    """Flat ``[a.b]`` tables of scalars and arrays (what the overlays need)."""
+    lines = []
+    for name, table in tables.items():
+        lines.append(f"[{name}]")
+        lines += [f"{k} = {_toml_value(v)}" for k, v in table.items()]
+        lines.append("")
+    path.write_text("\n".join(lines))
+
+
+def fly_loopback(trajectory_name: str, mode: int, run: LoopbackRun, *, seed: int = 0, delay: float = 0.0,
+                 noise: list[str] = (), timeout: float | None = None, service_overrides: dict[str, dict] | None = None,
+                 vehicle_faults: list[dict] = ()) -> dict:
+    """Fly one loopback flight into ``run.directory``; the scored result (DESIGN.md keys,
+    plus the service's latency, events and counters)."""
+    from .experiments import load_settings, load_trajectory
+
+    traj = load_trajectory(trajectory_name, mode)
+    start = traj.sample(0.0)
+    sim_gnss = load_settings().sim.gnss
+    virtual = load_virtual_config()
+    companion_port, gcs_port = free_udp_port(), free_udp_port()
+    zenoh_port = free_tcp_port()
+    vehicle_table = {
+        "start_position": [float(start.p[0, 0]), float(start.p[0, 1]), 0.0],
+        "start_yaw": float(start.yaw[0]),
+        "gnss_pty": str(run.directory / "gnss"), "mag_pty": str(run.directory / "mag"),
+        "truth_out": str(run.truth), "status_out": str(run.directory / "vehicle.json"), "seed": seed,
+    }
+    tables = {"virtual": vehicle_table,
+              "virtual.companion": {"local_port": free_udp_port(), "remote_port": companion_port},
+              "virtual.gcs": {"local_port": free_udp_port(), "remote_port": gcs_port}}
+    write_toml(run.vehicle_config, tables)
+    if vehicle_faults:
+        with run.vehicle_config.open("a") as f:
+            for fault in vehicle_faults:
+                f.write("[[virtual.faults]]\n" + "".join(f"{k} = {_toml_value(v)}\n" for k, v in fault.items()))
+    service = {
+        "service": {"vehicle_id": "sitl"},
+        "mission": {"trajectory": trajectory_name, "mode": mode, "start": "auto"},
+        "links.fc": {"connection": f"udpin://127.0.0.1:{companion_port}"},
+        "links.gnss.port": {"url": str(run.directory / "gnss")},
+        "links.gnss.decoder": {"latency_s": delay, "origin_lat_deg": sim_gnss.origin_lat_deg,
+                               "origin_lon_deg": sim_gnss.origin_lon_deg, "origin_height_m": sim_gnss.origin_height},
+        "links.mag.port": {"url": str(run.directory / "mag")},
+        "links.mag.decoder": {"axes": list(virtual.mag_axes)},
+        "telemetry": {"vehicle_id": "sitl"},
+        "telemetry.session": {"listen": [f"tcp/127.0.0.1:{zenoh_port}"], "multicast_scouting": False},
+        "recording": {"path": str(run.directory)},
+    }
+    for name, table in (service_overrides or {}).items():
+        service[name] = {**service.get(name, {}), **table}
+    write_toml(run.service_config, service)
+
+    py = [sys.executable, "-m", "companion.cli"]
+    vehicle_cmd = py + ["sitl", "--vehicle-only", "--vehicle-config", str(run.vehicle_config), "--delay", str(delay)]
+    vehicle_cmd += [x for item in noise for x in ("--noise", item)]
+    limit = timeout if timeout is not None else traj.duration + 120.0
+    wall0 = time.monotonic()
+    logs = {name: (run.directory / f"{name}.log").open("w") for name in ("vehicle", "service")}
+    vehicle = subprocess.Popen(vehicle_cmd, stdout=logs["vehicle"], stderr=subprocess.STDOUT)
+    service_proc = None
+    try:
+        _wait_for(run.directory / "vehicle.json", wall0 + 60.0, vehicle)
+        service_proc = subprocess.Popen(
+            py + ["run", "--config", str(run.service_config), "--record", str(run.recording), "--summary", str(run.summary)],
+            stdout=logs["service"], stderr=subprocess.STDOUT)
+        try:
+            service_proc.wait(max(1.0, limit - (time.monotonic() - wall0)))
+        except subprocess.TimeoutExpired:
+            _stop(service_proc)
+    finally:
+        if service_proc is not None:
+            _stop(service_proc)
+        _stop(vehicle)
+        for f in logs.values():
+            f.close()
+    wall = time.monotonic() - wall0
+    if not run.summary.exists():
+        raise RuntimeError(f"the service left no summary; see {run.directory / 'service.log'}")
+    status = json.loads(run.summary.read_text())
+    truth = dict(np.load(run.truth))
+    vehicle_summary = json.loads(run.truth.with_suffix(".json").read_text())
+    estimates = load_estimates(run.recording) if run.recording.exists() else []
+    result = score(traj, truth, status.get("trajectory_t0"), estimates)
+    result.update({k: v for k, v in status.items() if k.startswith(("latency_ms", "mpc_solve_ms"))})
+    result.update({"phase": status["phase"], "failsafe_reason": status["failsafe_reason"],
+                   "crashed": any(e.get("kind") == "crash" for e in vehicle_summary.get("events", [])),
+                   "controller_fallbacks": sum(v for k, v in status["pilot"].items() if k != "ticks"),
+                   "events": [e["kind"] for e in status["events"]], "wall_s": wall, "run_directory": str(run.directory)})
+    result["completed"] = result["completed"] and status["phase"] == "done"
+    return result
+
+
+def run_sitl_command(args) -> int:
+    from .report import error_table, to_json
+
+    if args.vehicle_only:
+        return run_vehicle_command(args)
+    directory = args.keep or Path(tempfile.mkdtemp(prefix="companion-sitl-"))
+    directory.mkdir(parents=True, exist_ok=True)
+    result = fly_loopback(args.trajectory, args.mode, LoopbackRun(directory), seed=args.seed or 0, delay=args.delay,
+                          noise=args.noise, timeout=args.timeout)
+    if args.json:
+        print(to_json(result))
+    else:
+        title = f"loopback {args.trajectory} mode {args.mode}, delay {args.delay} s: {result['phase']}"
+        print(title)
+        for prefix in ("tracking", "estimation"):
+            if f"{prefix}_position_rmse_m" in result:
+                print(error_table(result, prefix, prefix))
+        for k in ("latency_ms_median", "latency_ms_p99", "mpc_solve_ms_median", "mpc_solve_ms_p99"):
+            if k in result:
+                print(f"{k:24s}{result[k]:8.2f}")
+        print(f"files in {directory}")
+    return 0 if result["completed"] else 1

@@ -1,0 +1,432 @@
+"""``companion run``: the service on the vehicle.
+
+Threads: one per link (FC over MAVLink, GNSS and magnetometer over serial) reads its
+device and puts ``Chunk``s on one queue; Zenoh telemetry and the recorder have their own
+writer threads; the control loop (the calling thread) does everything that decides:
+
+    drain the queue in arrival order ─► record each chunk ─► its measurements into the estimator
+    on an IMU sample, at the control rate: estimate ─► flight state machine ─► Pilot ─► FC
+
+Only the control thread touches the estimator and the pilot, in the recorded order, so
+``companion replay`` reproduces every estimate exactly. A tick is triggered by the IMU
+sample that completes a control period (that sample's arrival → setpoint sent is the
+latency reported); with no IMU the loop still ticks on a timer, so a silent FC is seen.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import os
+import queue
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from estimator import Estimator, EstimatorConfig, GnssFix, ImuSample, MagSample, NavState
+from links import (
+    Chunk, FcLink, FcLinkConfig, FcStatus, GnssDecoder, GnssDecoderConfig, MagDecoder, MagDecoderConfig,
+    SerialConfig, SerialLink, Telemetry, TelemetryConfig,
+)
+from offboard import (
+    GeometricConfig, HoverTrajectory, MpcConfig, MpcController, Pilot, PilotCommand, PilotConfig, ThrustModel,
+    VehicleParams,
+)
+
+from .config import CONFIG_DIR, apply_overrides, build, load_toml, merge, to_table
+from .flight import FLYING_PHASES, Decision, FailsafeConfig, FlightDirector, MissionConfig, Observation, Phase
+from .recording import ESTIMATOR_INPUTS, Recorder, RecorderConfig
+from .systemd import Notifier
+
+log = logging.getLogger("companion")
+
+SERVICE_FILES = ("vehicle.toml", "estimator.toml", "controller.toml", "companion.toml")
+
+
+@dataclass(frozen=True)
+class SerialDevice:
+    """A serial sensor: where it is and how its bytes decode."""
+
+    enabled: bool = True
+    port: SerialConfig = field(default_factory=SerialConfig)
+
+
+@dataclass(frozen=True)
+class GnssDevice(SerialDevice):
+    decoder: GnssDecoderConfig = field(default_factory=GnssDecoderConfig)
+
+
+@dataclass(frozen=True)
+class MagDevice(SerialDevice):
+    decoder: MagDecoderConfig = field(default_factory=MagDecoderConfig)
+
+
+@dataclass(frozen=True)
+class LinksConfig:
+    fc: FcLinkConfig = field(default_factory=FcLinkConfig)
+    gnss: GnssDevice = field(default_factory=GnssDevice)
+    mag: MagDevice = field(default_factory=MagDevice)
+
+
+@dataclass(frozen=True)
+class RecordingConfig:
+    enabled: bool = True
+    # A directory gets one file per run, named by UTC start time and PID (a recording is
+    # never overwritten, also not by a restart within the same second).
+    path: str = "/var/lib/agile-companion/recordings"
+    writer: RecorderConfig = field(default_factory=RecorderConfig)
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    vehicle_id: str = "agile1"
+    control_rate_hz: float = field(default=100.0, metadata={"range": (10.0, 500.0), "unit": "Hz"})
+    # Chunks waiting for the control thread; beyond this the newest are dropped and counted.
+    queue_max: int = field(default=20000, metadata={"range": (100, 1000000)})
+    # Stop once the flight is done (or failed safe and disarmed); False keeps serving.
+    exit_when_done: bool = True
+    # Longest the loop waits for data before ticking on its timer.
+    idle_tick_s: float = field(default=0.02, metadata={"range": (0.001, 1.0), "unit": "s"})
+
+
+@dataclass(frozen=True)
+class ServiceSettings:
+    """Everything ``companion run`` is built from, one TOML table per field."""
+
+    service: ServiceConfig = field(default_factory=ServiceConfig)
+    links: LinksConfig = field(default_factory=LinksConfig)
+    telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)
+    recording: RecordingConfig = field(default_factory=RecordingConfig)
+    mission: MissionConfig = field(default_factory=MissionConfig)
+    failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
+    vehicle: VehicleParams = field(default_factory=VehicleParams)
+    thrust: ThrustModel = field(default_factory=ThrustModel)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    geometric: GeometricConfig = field(default_factory=GeometricConfig)
+    mpc: MpcConfig = field(default_factory=MpcConfig)
+    pilot: PilotConfig = field(default_factory=PilotConfig)
+
+
+def load_service_settings(extra: list[Path] = (), overrides: list[str] = ()) -> tuple[ServiceSettings, dict]:
+    """Defaults from ``config/`` merged with ``extra`` files and ``a.b=VALUE`` overrides;
+    also the merged table (the effective configuration, for status queries and recordings).
+    Each file is validated on its own first, so an error names the file it is in."""
+    table: dict = {}
+    for path in [CONFIG_DIR / name for name in SERVICE_FILES] + [Path(p) for p in extra]:
+        t = load_toml(path)
+        build(ServiceSettings, t, str(path))
+        table = merge(table, t)
+    table = apply_overrides(table, overrides)
+    return settings_from_table(table), table
+
+
+def settings_from_table(table: dict, source: str = "configuration") -> ServiceSettings:
+    """Validated settings from a merged table (a config, or the one a recording carries)."""
+    settings = build(ServiceSettings, table, source)
+    # The links subtract each sensor's latency; the estimator's delay history is sized
+    # from the same numbers, so there is one place to set them.
+    links = settings.links
+    est = dataclasses.replace(settings.estimator, gnss_latency_s=links.gnss.decoder.latency_s,
+                              mag_latency_s=links.mag.decoder.latency_s,
+                              attitude_latency_s=links.fc.decoder.attitude_latency_s)
+    return dataclasses.replace(settings, estimator=est)
+
+
+def make_decoders(settings: ServiceSettings) -> dict[str, Any]:
+    """A fresh decoder per link name: what the links use live and replay uses again."""
+    links = settings.links
+    return {
+        "fc": links.fc.make_decoder(),
+        "gnss": GnssDecoder(links.gnss.decoder),
+        "mag": MagDecoder(links.mag.decoder),
+    }
+
+
+def make_estimator(settings: ServiceSettings) -> Estimator:
+    return Estimator(settings.estimator)
+
+
+def _recording_path(config: RecordingConfig) -> Path:
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
+    return Path(config.path) / f"flight-{stamp}-{os.getpid()}.mcap"
+
+
+def _warm_up(controller, ticks: int = 5) -> None:
+    """A few solves on a hover before anything flies: the first calls into the solver pay
+    for allocations and caches (tens of ms) that must not land in a control tick."""
+    hover = HoverTrajectory((0.0, 0.0, 1.0), 1.0)
+    state = NavState(t=0.0, p=np.array([0.0, 0.0, 1.0]), v=np.zeros(3), q=np.array([1.0, 0.0, 0.0, 0.0]))
+    for k in range(ticks):
+        controller.update(0.01 * k, state, hover)
+    controller.reset()
+
+
+class LatencyStats:
+    """Bounded reservoir of per-tick figures (ms): the last ``n`` values."""
+
+    def __init__(self, n: int = 20000):
+        self._v = np.zeros(n)
+        self._n = 0
+
+    def add(self, value_ms: float) -> None:
+        self._v[self._n % self._v.size] = value_ms
+        self._n += 1
+
+    def summary(self, prefix: str) -> dict[str, float]:
+        v = self._v[: min(self._n, self._v.size)]
+        if v.size == 0:
+            return {}
+        return {f"{prefix}_median": float(np.median(v)), f"{prefix}_p99": float(np.percentile(v, 99)),
+                f"{prefix}_max": float(v.max()), f"{prefix}_count": int(self._n)}
+
+
+class Service:
+    """The running service (module docstring). ``run()`` blocks until done or ``stop()``."""
+
+    def __init__(self, settings: ServiceSettings, effective: dict, trajectory, *, clock: Callable[[], float] = time.monotonic,
+                 recording_path: Path | None = None, notifier: Notifier | None = None):
+        self.settings = settings
+        self.effective = effective
+        self.clock = clock
+        self.notifier = notifier or Notifier()
+        s = settings
+        self.queue: queue.Queue[Chunk] = queue.Queue(maxsize=s.service.queue_max)
+        self.estimator = make_estimator(s)
+        ctrl = MpcController(s.vehicle, s.mpc)
+        self.pilot = Pilot(ctrl, s.vehicle, s.thrust, self.estimator, dataclasses.replace(s.pilot, fallback=s.geometric))
+        _warm_up(ctrl)
+        self.director = FlightDirector(trajectory, s.mission, s.failsafe)
+        self.trajectory = trajectory
+        self.fc = FcLink(s.links.fc, self._sink, clock=clock)
+        self.serial: dict[str, SerialLink] = {}
+        decoders = make_decoders(s)
+        for name in ("gnss", "mag"):
+            dev = getattr(s.links, name)
+            if dev.enabled:
+                self.serial[name] = SerialLink(name, dev.port, decoders[name], self._sink, clock=clock)
+        self.recorder: Recorder | None = None
+        if s.recording.enabled or recording_path is not None:
+            path = recording_path or _recording_path(s.recording)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self.recorder = Recorder(path, {"config": effective, "trajectory": trajectory.name}, clock=clock,
+                                     config=s.recording.writer)
+            self.recording_path = path
+        else:
+            self.recording_path = None
+        self.telemetry = Telemetry(s.telemetry, self.status, lambda: self.effective, clock=clock)
+        self.counters = {"chunks": 0, "queue_dropped": 0, "ticks": 0, "timer_ticks": 0, "setpoints": 0,
+                         "commands": 0, "estimator_rejected": 0}
+        self.latency = LatencyStats()
+        self.solve = LatencyStats()
+        self.events: list[dict] = []
+        self._stop = threading.Event()
+        self._fc_status: FcStatus | None = None
+        self._last_imu_arrival: float | None = None
+        self._last_imu_t: float | None = None
+        self._last_gnss_arrival: float | None = None
+        self._last_fix: int | None = None
+        self._mag_seen = False
+        self._next_tick = -math.inf
+        self._consecutive_fallbacks = 0
+        self._last_command: PilotCommand | None = None
+
+    # -- link side (link threads) ------------------------------------------------------------
+    def _sink(self, chunk: Chunk) -> None:
+        try:
+            self.queue.put_nowait(chunk)
+        except queue.Full:
+            # Decoded but never recorded: replay of this link diverges from here on, and
+            # the recording says so.
+            self.counters["queue_dropped"] += 1
+            if self.recorder is not None:
+                self.recorder.event(chunk.t, "queue_dropped", {"link": chunk.link})
+
+    # -- control side ------------------------------------------------------------------------
+    def _ingest(self, chunk: Chunk) -> bool:
+        """Record and apply one chunk; True if it carried an IMU sample."""
+        self.counters["chunks"] += 1
+        if self.recorder is not None:
+            self.recorder.chunk(chunk)
+        imu = False
+        for m in chunk.measurements:
+            if isinstance(m, ESTIMATOR_INPUTS):
+                if self.estimator.add(m) == "rejected":
+                    self.counters["estimator_rejected"] += 1
+                if isinstance(m, ImuSample):
+                    imu = True
+                    self._last_imu_arrival, self._last_imu_t = chunk.t, m.t
+                elif isinstance(m, GnssFix):
+                    self._last_gnss_arrival, self._last_fix = chunk.t, int(m.fix_quality)
+                elif isinstance(m, MagSample):
+                    self._mag_seen = True
+            elif isinstance(m, FcStatus):
+                self._fc_status = m
+        return imu
+
+    def _drain(self, timeout: float) -> float | None:
+        """Wait up to ``timeout`` for data, then ingest everything queued, in order; the
+        arrival time of the newest IMU sample among it (None if none came)."""
+        imu_arrival = None
+        try:
+            chunk = self.queue.get(timeout=timeout)
+            while True:
+                if self._ingest(chunk):
+                    imu_arrival = chunk.t
+                chunk = self.queue.get_nowait()
+        except queue.Empty:
+            pass
+        return imu_arrival
+
+    def _observe(self, t: float, state: NavState | None) -> Observation:
+        st = self._fc_status
+        return Observation(
+            t=t, fc_connected=self.fc.connected, fc_armed=bool(st and st.armed),
+            fc_offboard=bool(st and st.mode == "OFFBOARD"), last_imu_t=self._last_imu_arrival,
+            last_gnss_t=self._last_gnss_arrival, gnss_fix=self._last_fix, mag_seen=self._mag_seen, state=state,
+            consecutive_fallbacks=self._consecutive_fallbacks,
+        )
+
+    def tick(self, t: float, imu_arrival: float | None) -> None:
+        """One control period at process time ``t``."""
+        self.counters["ticks"] += 1
+        state = self.estimator.state_at(t) if self.estimator.aligned else None
+        if state is not None and self.recorder is not None:
+            self.recorder.estimate(t, state)
+        decision = self.director.step(self._observe(t, state))
+        self._act(t, state, decision, imu_arrival)
+        self.notifier.watchdog(t)
+        if state is not None:
+            self.telemetry.publish("state", {"t": t, "p": state.p, "v": state.v, "q": state.q,
+                                             "covariance_diag": np.diag(state.covariance), "phase": decision.phase.value})
+
+    def _act(self, t: float, state: NavState | None, d: Decision, imu_arrival: float | None) -> None:
+        if d.track is not None and state is not None:
+            traj, tau = d.track
+            cmd = self.pilot.command(t, tau, state, traj)
+            self._send(t, cmd, imu_arrival)
+            self._consecutive_fallbacks = self._consecutive_fallbacks + 1 if cmd.source == "fallback" else 0
+        elif d.idle:
+            self.fc.send_rates(np.zeros(3), 0.0)
+            self.counters["setpoints"] += 1
+        for name in d.commands:
+            self.counters["commands"] += 1
+            getattr(self.fc, name)()
+        if d.event is not None:
+            self._event(t, *d.event)
+
+    def _send(self, t: float, cmd: PilotCommand, imu_arrival: float | None) -> None:
+        self.fc.send_rates(cmd.body_rates, cmd.thrust_normalized)
+        sent = self.clock()
+        self.counters["setpoints"] += 1
+        self._last_command = cmd
+        if imu_arrival is not None:
+            self.latency.add((sent - imu_arrival) * 1e3)
+        self.solve.add(cmd.solve_ms)
+        if self.recorder is not None:
+            self.recorder.setpoint(cmd)
+        self.telemetry.publish("setpoint", {"t": t, "body_rates": cmd.body_rates, "thrust_normalized": cmd.thrust_normalized,
+                                            "source": cmd.source, "solve_ms": cmd.solve_ms})
+
+    def _event(self, t: float, kind: str, detail: dict) -> None:
+        event = {"t": t, "kind": kind, **detail}
+        self.events.append(event)
+        log.info("%s %s", kind, detail)
+        if self.recorder is not None:
+            self.recorder.event(t, kind, detail)
+        self.telemetry.publish("events", event)
+        self.notifier.status(f"{self.director.phase.value}: {kind}")
+
+    def health(self) -> dict:
+        out = {"fc": self.fc.health(), "estimator": self.estimator.health()}
+        out.update({name: link.health() for name, link in self.serial.items()})
+        return out
+
+    def status(self) -> dict:
+        """What the status queryable and the exit summary report."""
+        d = self.director
+        out = {
+            "phase": d.phase.value, "failsafe_reason": d.failsafe_reason, "trajectory": self.trajectory.name,
+            "trajectory_t0": d.trajectory_t0, "counters": dict(self.counters), "pilot": dict(self.pilot.counters),
+            "events": list(self.events), "recording": str(self.recording_path) if self.recording_path else None,
+        }
+        out.update(self.latency.summary("latency_ms"))
+        out.update(self.solve.summary("mpc_solve_ms"))
+        return out
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def run(self) -> dict:
+        """Start the links, serve until done or stopped, shut everything down; the status."""
+        period = 1.0 / self.settings.service.control_rate_hz
+        self.telemetry.start()
+        self.fc.start()
+        for link in self.serial.values():
+            link.start()
+        self.notifier.ready()
+        self._event(self.clock(), "started", {"recording": str(self.recording_path) if self.recording_path else None})
+        next_health = 0.0
+        try:
+            while not self._stop.is_set():
+                imu_arrival = self._drain(self.settings.service.idle_tick_s)
+                now = self.clock()
+                if imu_arrival is not None and now >= self._next_tick:
+                    # On schedule, or restart the schedule after a stall instead of
+                    # bursting ticks to catch up.
+                    self._next_tick = self._next_tick + period if now - self._next_tick < period else now + period
+                    self.tick(now, imu_arrival)
+                elif now >= self._next_tick + 2 * period:
+                    # No IMU for two periods: tick anyway so the state machine sees it.
+                    self._next_tick = now + period
+                    self.counters["timer_ticks"] += 1
+                    self.tick(now, None)
+                if now >= next_health:
+                    next_health = now + 0.5
+                    self.telemetry.publish("health", self.health())
+                    self.telemetry.publish("timing", {**self.latency.summary("latency_ms"), **self.solve.summary("mpc_solve_ms")})
+                if self.settings.service.exit_when_done and self._finished():
+                    break
+        finally:
+            self._shutdown()
+        return self.status()
+
+    def _finished(self) -> bool:
+        d = self.director
+        armed = bool(self._fc_status and self._fc_status.armed)
+        return d.phase == Phase.DONE or (d.phase == Phase.FAILSAFE and not armed)
+
+    def _shutdown(self) -> None:
+        self.notifier.stopping()
+        if self.director.phase in FLYING_PHASES:
+            # Stopped mid-flight (signal): hand the vehicle to the FC rather than let the
+            # offboard-loss timeout decide.
+            self.fc.hold()
+        self.fc.stop()
+        for link in self.serial.values():
+            link.stop()
+        if self.recorder is not None:
+            self.recorder.event(self.clock(), "stopped", {"phase": self.director.phase.value})
+            self.recorder.close()
+        self.telemetry.stop()
+        self.notifier.close()
+
+
+def run_service(settings: ServiceSettings, effective: dict, trajectory, recording_path: Path | None = None) -> dict:
+    """Build and run the service; SIGINT/SIGTERM stop it cleanly."""
+    service = Service(settings, effective, trajectory, recording_path=recording_path)
+    previous = {sig: signal.signal(sig, lambda *_: service.stop()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        return service.run()
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def check_config(settings: ServiceSettings) -> dict:
+    """The effective configuration as a plain table (``--check-config``)."""
+    return to_table(settings)
