@@ -22,7 +22,13 @@ from __future__ import annotations
 
 import random
 import re
+import time
+from collections import Counter
 from pathlib import Path
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from links.nmea import NmeaFramer, encode_sentence, nmea_checksum
 
@@ -158,6 +164,110 @@ def reference_sentences(stream: bytes) -> list[str]:
     return out
 
 
+def canonical(sentence: bytes) -> str:
+    """``$body*HH`` of a generated sentence (line end dropped, checksum in upper case)."""
+    star = sentence.rindex(b"*")
+    body = sentence[1:star].decode("ascii")
+    return f"${body}*{nmea_checksum(body)}"
+
+
+def expected_sentences(pieces: list[tuple[str, bytes]]) -> list[str]:
+    """What a stream of pieces must frame to: every valid piece, in order, and between
+    them whatever each stretch of consecutive garbage pieces frames to on its own."""
+    out: list[str] = []
+    garbage = b""
+    for kind, data in pieces + [("valid", b"")]:
+        if kind != "valid":
+            garbage += data
+            continue
+        out += reference_sentences(garbage)
+        garbage = b""
+        if data:
+            out.append(canonical(data))
+    return out
+
+
+def capture(name: str) -> bytes:
+    path = REAL / name
+    if not path.exists():
+        pytest.skip(f"real capture {path} not available")
+    return path.read_bytes()
+
+
+def sentence_spans(data: bytes) -> list[tuple[int, int]]:
+    """(start, end) of every sentence of a clean capture, ``$`` to the last checksum digit."""
+    return [(m.start(), m.end()) for m in _SENTENCE.finditer(data)]
+
+
+CORRUPTIONS = ("flip", "truncate", "duplicate", "burst")
+
+
+def corrupt(data: bytes, spans: list[tuple[int, int]], rng: random.Random, mode: str,
+            n: int) -> tuple[bytes, set[int]]:
+    """``data`` with ``n`` corruptions of ``mode`` (``mixed``: any), and the indices of the
+    sentences they touched. ``flip``: one bit of one byte of a sentence, at most one per
+    sentence; ``truncate``: a sentence loses its end (from a random byte to its last
+    checksum digit); ``duplicate``: a random slice of the stream (up to 3 kB) is inserted
+    again at a random place; ``burst``: a UBX, RTCM3 or random-byte burst is inserted at a
+    random place. An insertion touches the sentence it lands strictly inside of."""
+    buf = bytearray(data)
+    starts = [a for a, _ in spans]
+    edits: list[tuple[int, int, bytes]] = []  # (position, bytes removed, bytes inserted)
+    touched: set[int] = set()
+    for _ in range(n):
+        m = rng.choice(CORRUPTIONS) if mode == "mixed" else mode
+        if m in ("flip", "truncate"):
+            k = rng.randrange(len(spans))
+            if k in touched:
+                continue
+            a, b = spans[k]
+            touched.add(k)
+            if m == "flip":
+                i = rng.randrange(a, b)
+                edits.append((i, 1, bytes([buf[i] ^ 1 << rng.randrange(8)])))
+            else:
+                i = rng.randrange(a + 1, b)
+                edits.append((i, b - i, b""))
+        else:
+            p = rng.randrange(len(buf) + 1)
+            if m == "duplicate":
+                x = rng.randrange(len(buf))
+                insert = bytes(buf[x : x + rng.randint(1, 3000)])
+            else:
+                insert = rng.choice((ubx_frame, rtcm3_frame, GARBAGE["random_bytes"]))(rng)
+            k = _bisect_right(starts, p) - 1
+            if k >= 0 and spans[k][0] < p < spans[k][1]:
+                if k in touched:
+                    continue
+                touched.add(k)
+            edits.append((p, 0, insert))
+    for i, removed, inserted in sorted(edits, key=lambda e: e[0], reverse=True):
+        buf[i : i + removed] = inserted
+    return bytes(buf), touched
+
+
+def _bisect_right(values: list[int], x: int) -> int:
+    lo, hi = 0, len(values)
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if x < values[mid]:
+            hi = mid
+        else:
+            lo = mid + 1
+    return lo
+
+
+def flip_prefix(sentence: str, originals: set[bytes]) -> bool:
+    """True if ``sentence`` is ``$P*HH`` cut from an original ``$PcHH…`` by one bit flip
+    that turned ``c`` into ``*`` (``c`` one of ``. + ( " : j``) where the XOR of ``P``
+    happens to be ``HH``: the one single-flip corruption a checksum cannot catch and the
+    framer cannot see without waiting for the line end."""
+    head, hh = sentence[:-3].encode(), sentence[-2:].encode()
+    n = len(head)
+    return any(o.startswith(head) and len(o) > n + 2 and bin(o[n] ^ 0x2A).count("1") == 1
+               and o[n + 1 : n + 3].upper() == hh for o in originals)
+
+
 def check_accounting(stream: bytes, out: list[str], framer: NmeaFramer) -> None:
     """Every byte and every ``$`` of ``stream`` (all fed to ``framer``) is accounted for."""
     c = framer.counters
@@ -201,3 +311,98 @@ def test_the_tail_left_by_a_comma_flipped_into_a_dollar_is_refused():
     assert framer.feed(stream) == []
     assert framer.counters["bad_address"] == 3 + 1 and framer.counters["unterminated"] == 1
     check_accounting(stream, [], framer)
+
+
+
+# --- framer: properties over generated streams -------------------------------------------
+
+PIECES = st.lists(st.tuples(st.sampled_from(KINDS), st.integers(0, 2**32 - 1)), max_size=24)
+
+
+def fast(max_examples: int) -> settings:
+    """Hypothesis settings for these tests: sized so the three fuzz files run in ~20 s on
+    a loaded 2-core machine (``tools/fuzz.py`` is where the 10⁵-case runs are)."""
+    return settings(max_examples=max_examples, deadline=None,
+                    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+
+
+@fast(400)
+@given(pieces=PIECES, chunk_seed=st.integers(0, 2**32 - 1), max_chunk=st.sampled_from((1, 5, 64, 4096)))
+def test_framer_recovers_every_valid_sentence_whatever_surrounds_it(pieces, chunk_seed, max_chunk):
+    parts = [(kind, piece(kind, seed)) for kind, seed in pieces]
+    stream = b"".join(data for _, data in parts)
+    framer = NmeaFramer()
+    out = []
+    for chunk in chunked(stream, random.Random(chunk_seed), max(max_chunk, len(stream) // 2000)):
+        out += framer.feed(chunk)
+        assert framer.buffered <= MAX_LENGTH + 3
+    assert out == expected_sentences(parts)
+    assert out == reference_sentences(stream)
+    check_accounting(stream, out, framer)
+
+
+@fast(300)
+@given(data=st.binary(max_size=4000), cuts=st.lists(st.integers(0, 4000), max_size=30))
+def test_framer_output_and_counters_do_not_depend_on_chunking(data, cuts):
+    whole = NmeaFramer()
+    expected = whole.feed(data)
+    split = NmeaFramer()
+    bounds = sorted({0, len(data), *(c for c in cuts if c < len(data))})
+    out = [s for a, b in zip(bounds, bounds[1:]) for s in split.feed(data[a:b])]
+    assert out == expected == reference_sentences(data)
+    assert split.counters == whole.counters and split.buffered == whole.buffered
+    check_accounting(data, out, split)
+
+
+@pytest.mark.parametrize("kind", ["random_bytes", "random_printable", "dollar_flood", "huge_run", "ubx"])
+def test_framer_work_is_linear_in_the_input(kind):
+    """No hang: the buffer never holds more than one bounded run, and 1 MB of garbage goes
+    through faster than any serial line delivers it (measured 60-180 MB/s for random bytes
+    or printable text and 0.9 MB/s for the worst case, a flood of ``$``, on this machine;
+    921600 Bd is 0.09 MB/s)."""
+    rng = random.Random(kind)
+    data = b""
+    while len(data) < 1 << 20:
+        data += GARBAGE[kind](rng)
+    framer = NmeaFramer()
+    out = []
+    t0 = time.perf_counter()
+    for i in range(0, len(data), 4096):
+        out += framer.feed(data[i : i + 4096])
+        assert framer.buffered <= MAX_LENGTH + 3
+    rate = len(data) / (time.perf_counter() - t0)
+    check_accounting(data, out, framer)
+    assert rate > (0.1e6 if kind == "dollar_flood" else 1e6)
+
+
+
+# --- framer: real captures with random corruption ----------------------------------------
+
+@pytest.mark.parametrize("name", CAPTURES)
+@fast(15)
+@given(seed=st.integers(0, 2**32 - 1), mode=st.sampled_from(CORRUPTIONS + ("mixed",)), n=st.integers(1, 60))
+def test_corrupted_captures_lose_only_the_sentences_touched(name, seed, mode, n):
+    data = capture(name)
+    spans = sentence_spans(data)
+    originals = [data[a:b] for a, b in spans]
+    corrupted, touched = corrupt(data, spans, random.Random(seed), mode, n)
+    framer = NmeaFramer()
+    out = framer.feed(corrupted)
+    check_accounting(corrupted, out, framer)
+    recovered = Counter(s.encode() for s in out)
+    untouched = Counter(originals[k] for k in range(len(spans)) if k not in touched)
+    assert not untouched - recovered  # every sentence no corruption landed in, as often as it was sent
+    assert sum(recovered[o] for o in set(originals)) >= len(spans) - len(touched)
+    if mode == "flip":  # one flip per sentence: nothing corrupted passes, bar flip_prefix
+        strays = [s for s in out if s.encode() not in set(originals)]
+        assert all(flip_prefix(s, set(originals)) for s in strays)
+
+
+def test_the_flip_prefix_case_is_what_the_checksum_cannot_catch():
+    # A real Trimble GGA; its '.' in the altitude flipped into '*' (0x2E -> 0x2A) leaves a
+    # sentence ending in the altitude's first decimals, whose checksum the prefix matches.
+    sent = b"$GPGGA,132829.30,4134.49937028,N,09345.03477333,W,2,09,1.0,279.525,M,-31.442,M,14.2,0133*49"
+    flipped = sent.replace(b"279.525", b"279*525")
+    (out,) = NmeaFramer().feed(flipped + b"\r\n")
+    assert out == "$GPGGA,132829.30,4134.49937028,N,09345.03477333,W,2,09,1.0,279*52"
+    assert flip_prefix(out, {sent})
