@@ -25,6 +25,10 @@ from estimator.measurements import FixQuality, GnssFix
 KNOTS_PER_MPS = 3600.0 / 1852.0
 """Speed conversion: 1 knot = 1852 m/h."""
 
+MAX_SPEED_MPS = 515.0
+"""1000 knots, the fastest ground speed taken as real (receivers stop reporting above it
+under the COCOM limits): a faster one is a corrupted field."""
+
 NOMINAL_SIGMA_M: dict[FixQuality, tuple[float, float]] = {
     FixQuality.SINGLE: (2.5, 5.0),
     FixQuality.DGPS: (0.7, 1.4),
@@ -349,7 +353,10 @@ class GnssDecoder:
     Counters (plus the framer's): ``fixes``, ``invalid_fixes`` (quality 0/unknown or no
     position), ``below_min_quality``, ``parse_errors``, ``ignored`` (types that do not
     make fixes: GSA, GSV, ZDA, other proprietary ...), ``late_sentences``,
-    ``epochs_without_gga``.
+    ``epochs_without_gga``, ``bad_fields`` (a field that parses but cannot be true — a
+    satellite count that is not in 0..999, a speed that is negative, NaN or above
+    ``MAX_SPEED_MPS``, a course outside 0-360° — is taken as absent: 0 satellites, no
+    velocity).
     """
 
     def __init__(self, config: GnssDecoderConfig | None = None) -> None:
@@ -359,7 +366,7 @@ class GnssDecoder:
         self.frame: LocalFrame | None = self.config.origin
         self._own = {k: 0 for k in (
             "fixes", "invalid_fixes", "below_min_quality", "parse_errors", "ignored", "late_sentences",
-            "epochs_without_gga",
+            "epochs_without_gga", "bad_fields",
         )}
         self._epoch: _Epoch | None = None
         self._expected: frozenset[str] | None = None
@@ -470,7 +477,7 @@ class GnssDecoder:
             velocity=velocity,
             velocity_sigma=velocity_sigma,
             lla=lla,
-            satellites=int(_number(_field(gga, 6)) or 0),
+            satellites=self._satellites(gga),
             utc_time=None if self._date is None else (self._date - _UNIX_EPOCH).days * 86400.0 + epoch.tod,
         )
 
@@ -489,6 +496,13 @@ class GnssDecoder:
         h, v = self.config.nominal_sigma(quality)
         return hdop * np.array([h, h, v])
 
+    def _satellites(self, gga: pynmea2.NMEASentence) -> int:
+        n = _number(_field(gga, 6))
+        if n is not None and not 0.0 <= n < 1000.0:
+            self._own["bad_fields"] += 1
+            return 0
+        return int(n or 0)
+
     def _velocity(self, s: dict[str, pynmea2.NMEASentence]) -> tuple[np.ndarray | None, float]:
         """(ENU [east, north] m/s or None, its 1-σ per axis)."""
         sigma = self.config.velocity_sigma_mps
@@ -501,6 +515,9 @@ class GnssDecoder:
             knots, course = _number(_field(rmc, 6)), _number(_field(rmc, 7))
             speed = None if knots is None else knots / KNOTS_PER_MPS
         if speed is None:
+            return None, sigma
+        if not 0.0 <= speed <= MAX_SPEED_MPS or (course is not None and not 0.0 <= course <= 360.0):
+            self._own["bad_fields"] += 1
             return None, sigma
         if course is None:
             # Receivers drop the course below their speed threshold: standing still, to

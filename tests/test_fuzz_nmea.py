@@ -30,7 +30,12 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from links.nmea import NmeaFramer, encode_sentence, nmea_checksum
+import math
+
+import numpy as np
+
+from estimator import FixQuality
+from links.nmea import GnssDecoder, GnssDecoderConfig, NmeaFramer, encode_sentence, nmea_checksum
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "nmea"
 CAPTURES = ("gpsd_ublox-zed-f9p-nmea.log", "gpsd_ublox-zed-f9r.log", "gpsd_nmea-rtk.log",
@@ -137,6 +142,79 @@ KINDS = ("valid",) * 3 + tuple(GARBAGE)
 def piece(kind: str, seed: int) -> bytes:
     rng = random.Random(seed)
     return valid_sentence(rng) if kind == "valid" else GARBAGE[kind](rng)
+
+
+NUMBERS = ("nan", "NaN", "-nan", "inf", "-inf", "Infinity", "1e9", "-1", "0", "-0", "0.0", "1e308", "1e309", "-1e309",
+           "1e-400", "9" * 400, "1_0", " 1", "+5", "0x10", "1.2.3", "", "12", "0.64", "545.4")
+"""Numeric field values: garbage, non-finite, absurd, and a few ordinary ones."""
+WRONG = {
+    "time": ("256161", "236060.5", "235960", "12345", "123456e9", "1234567", "nan", "", "12:34:56", "-12345"),
+    "lat": ("9500.000", "9000.0001", "4861.5", "0", "", "nan", "-4807.0", "4807", "4807.038e3", "00000.0000"),
+    "lat_dir": ("X", "", "n", "NS"),
+    "lon": ("20000.000", "18000.0001", "01160.0", "0", "", "inf", "-01131.0", "01131"),
+    "lon_dir": ("Q", "", "e", "EW"),
+    "quality": ("7", "8", "9", "", "x", "-1", "10", "04"),
+    "number": NUMBERS,
+    "date": ("320219", "290223", "000000", "311399", "1170", "", "999999", "31022a"),
+    "course": NUMBERS + ("360.0", "400", "-10", "054.7"),
+}
+"""Wrong values per field kind."""
+GOOD = {"time": "123519.00", "lat": "4807.03800", "lat_dir": "N", "lon": "01131.00000", "lon_dir": "E",
+        "quality": "4", "number": "0.9", "date": "230394", "course": "054.7"}
+FIX_LAYOUT = {
+    "GGA": ("time", "lat", "lat_dir", "lon", "lon_dir", "quality", "number", "number", "number", "M", "number", "M",
+            "", ""),
+    "RMC": ("time", "A", "lat", "lat_dir", "lon", "lon_dir", "number", "course", "date", "", "", "R", "V"),
+    "VTG": ("course", "T", "", "M", "number", "N", "number", "K", "R"),
+    "GST": ("time", "number", "number", "number", "number", "number", "number", "number"),
+    "PUBX": ("00", "time", "lat", "lat_dir", "lon", "lon_dir", "number", "G3", "number", "number", "number",
+             "course", "number", "", "number", "number", "number", "number", "0", "0"),
+}
+"""Field layout of the fix-contributing sentences: a field kind, or a literal."""
+
+
+def fix_sentence(rng: random.Random, kind: str, time: str, p_wrong: float) -> bytes:
+    """A checksum-valid fix-contributing sentence of ``kind`` at UTC ``time`` whose fields
+    are each wrong with probability ``p_wrong``; sometimes cut short or given extra fields."""
+    fields = []
+    for f in FIX_LAYOUT[kind]:
+        if f not in GOOD:
+            fields.append(f)
+        elif rng.random() < p_wrong:
+            fields.append(rng.choice(WRONG[f]))
+        else:
+            fields.append(time if f == "time" else GOOD[f])
+    if rng.random() < 0.05:
+        fields = fields[: rng.randrange(len(fields))]
+    elif rng.random() < 0.05:
+        fields += ["1"] * rng.randint(1, 5)
+    talker = "" if kind == "PUBX" else rng.choice(("GN", "GP", "GL"))
+    return encode_sentence(",".join([talker + kind, *fields]))
+
+
+def fix_epochs(rng: random.Random, n: int, p_wrong: float) -> bytes:
+    """``n`` receiver epochs, 0.1 s apart, each a random subset of GGA, RMC, VTG, GST and
+    PUBX,00 in a random order, their fields wrong with probability ``p_wrong``."""
+    out = []
+    tod = rng.uniform(0.0, 86400.0)
+    for _ in range(n):
+        tod = (tod + 0.1) % 86400.0
+        h, rem = divmod(round(tod * 100), 360000)
+        m, cs = divmod(rem, 6000)
+        time = f"{h:02d}{m:02d}{cs // 100:02d}.{cs % 100:02d}"
+        kinds = [k for k in FIX_LAYOUT if k == "GGA" or rng.random() < 0.6]
+        rng.shuffle(kinds)
+        out += [fix_sentence(rng, k, time, p_wrong) for k in kinds]
+    return b"".join(out)
+
+
+def sentence(kind: str, time: str = "120000.00", **override: str) -> bytes:
+    """A fix-contributing sentence with good values, data field ``i`` set to
+    ``override[f"f{i}"]``."""
+    fields = [time if f == "time" else GOOD.get(f, f) for f in FIX_LAYOUT[kind]]
+    for key, value in override.items():
+        fields[int(key[1:])] = value
+    return encode_sentence(",".join([("" if kind == "PUBX" else "GN") + kind, *fields]))
 
 
 def chunked(data: bytes, rng: random.Random, max_size: int) -> list[bytes]:
@@ -406,3 +484,54 @@ def test_the_flip_prefix_case_is_what_the_checksum_cannot_catch():
     (out,) = NmeaFramer().feed(flipped + b"\r\n")
     assert out == "$GPGGA,132829.30,4134.49937028,N,09345.03477333,W,2,09,1.0,279*52"
     assert flip_prefix(out, {sent})
+
+
+
+# --- GNSS decoder: never raises, never emits a wrong value --------------------------------
+
+def check_fix(fix, config: GnssDecoderConfig) -> None:
+    """A fix the estimator may ingest: finite everywhere, lat/lon/height in range, σ ≥ the
+    floor, a valid quality at or above the configured minimum."""
+    lat, lon, h = fix.lla
+    assert np.all(np.isfinite(fix.lla)) and abs(lat) <= math.pi / 2 and abs(lon) <= math.pi
+    assert fix.position.shape == (3,) and np.all(np.isfinite(fix.position)) and math.isfinite(fix.t)
+    assert fix.sigma.shape == (3,) and np.all(np.isfinite(fix.sigma)) and np.all(fix.sigma >= config.sigma_floor_m)
+    assert fix.fix_quality != FixQuality.INVALID and fix.fix_quality >= config.min_fix_quality
+    assert fix.velocity is None or (fix.velocity.shape == (2,) and np.all(np.isfinite(fix.velocity)))
+    assert math.isfinite(fix.velocity_sigma) and fix.velocity_sigma > 0.0
+    assert isinstance(fix.satellites, int) and fix.satellites >= 0
+    assert fix.utc_time is None or math.isfinite(fix.utc_time)
+
+
+def decode_checked(data: bytes, config: GnssDecoderConfig | None = None, chunk: int = 4096) -> list:
+    config = config or GnssDecoderConfig()
+    decoder = GnssDecoder(config)
+    fixes = [f for i in range(0, len(data), chunk) for f in decoder.decode(0.01 * i, data[i : i + chunk])]
+    for f in fixes:
+        check_fix(f, config)
+    return fixes
+
+
+def one_fix(*sentences: bytes, config: GnssDecoderConfig | None = None) -> tuple[list, dict[str, int]]:
+    """Fixes and counters of one epoch's sentences, closed by a GST 1 s later (which opens
+    an epoch of its own and makes no fix)."""
+    config = config or GnssDecoderConfig()
+    decoder = GnssDecoder(config)
+    fixes = decoder.decode(0.0, b"".join(sentences) + sentence("GST", "120001.00"))
+    for f in fixes:
+        check_fix(f, config)
+    return fixes, decoder.counters
+
+
+@pytest.mark.parametrize("field", ["f6=inf", "f6=nan", "f6=-3", "f6=1e9"])
+def test_an_impossible_satellite_count_is_counted_and_read_as_zero(field):
+    key, value = field.split("=")
+    (fix,), c = one_fix(sentence("GGA", **{key: value}))
+    assert fix.satellites == 0 and c["bad_fields"] == 1 and c["fixes"] == 1
+
+
+@pytest.mark.parametrize("vtg", [{"f0": "inf"}, {"f0": "nan"}, {"f0": "400"}, {"f6": "nan"}, {"f6": "-1"},
+                                 {"f6": "1e9"}, {"f6": "inf"}])
+def test_an_impossible_speed_or_course_is_counted_and_gives_no_velocity(vtg):
+    (fix,), c = one_fix(sentence("GGA"), sentence("VTG", **vtg))
+    assert fix.velocity is None and c["bad_fields"] == 1
