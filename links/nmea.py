@@ -25,6 +25,10 @@ from estimator.measurements import FixQuality, GnssFix
 KNOTS_PER_MPS = 3600.0 / 1852.0
 """Speed conversion: 1 knot = 1852 m/h."""
 
+HEIGHT_RANGE_M = (-1000.0, 50_000.0)
+"""Ellipsoidal heights a fix may have (m): below the Dead Sea shore (-430 m) over the
+deepest geoid low (-106 m) with margin, up to the u-blox airborne limit of 50 km."""
+
 MAX_SPEED_MPS = 515.0
 """1000 knots, the fastest ground speed taken as real (receivers stop reporting above it
 under the COCOM limits): a faster one is a corrupted field."""
@@ -288,15 +292,36 @@ _FIX_TYPES = frozenset({"GGA", "RMC", "VTG", "GST", "PUBX"})
 """Sentence types that contribute to a fix (``PUBX`` means ``PUBX,00``)."""
 
 
+_HHMMSS = re.compile(r"([0-9]{2})([0-9]{2})([0-9]{2}(?:\.[0-9]*)?)")
+_ANGLE = re.compile(r"([0-9]+)([0-9]{2}\.[0-9]+)")
+
+
 def seconds_of_day(hhmmss: str) -> float | None:
     """UTC seconds of day of ``hhmmss[.ss...]``, parsed exactly (pynmea2 truncates to µs
-    through a float product); None when empty or malformed."""
-    if len(hhmmss) < 6 or not hhmmss[:6].isdigit():
+    through a float product); None when empty, malformed or not a time of day (hours ≥ 24,
+    minutes ≥ 60, seconds ≥ 61: 60.x is a leap second)."""
+    m = _HHMMSS.fullmatch(hhmmss)
+    if m is None:
         return None
-    try:
-        return int(hhmmss[0:2]) * 3600 + int(hhmmss[2:4]) * 60 + float(hhmmss[4:])
-    except ValueError:
+    hours, minutes, seconds = int(m[1]), int(m[2]), float(m[3])
+    if hours >= 24 or minutes >= 60 or seconds >= 61.0:
         return None
+    return hours * 3600 + minutes * 60 + seconds
+
+
+def _degrees(dm: str, hemisphere: str, signs: str, limit: float) -> float | None:
+    """Signed degrees of an NMEA ``d..dmm.mm…`` angle and its hemisphere letter (``signs``:
+    the positive one and the negative one, ``"NS"``). ValueError when the text is not such
+    an angle; None when it is one that cannot be: another letter, minutes ≥ 60 or more
+    than ``limit`` degrees (pynmea2 reads all three as valid, an unknown letter as 0°)."""
+    m = _ANGLE.fullmatch(dm)
+    if m is None:
+        raise ValueError(f"not an NMEA angle: {dm!r}")
+    minutes = float(m[2])
+    value = int(m[1]) + minutes / 60.0
+    if len(hemisphere) != 1 or hemisphere not in signs or minutes >= 60.0 or value > limit:
+        return None
+    return -value if hemisphere == signs[1] else value
 
 
 def _field(msg: pynmea2.NMEASentence, index: int) -> str:
@@ -353,7 +378,9 @@ class GnssDecoder:
     Counters (plus the framer's): ``fixes``, ``invalid_fixes`` (quality 0/unknown or no
     position), ``below_min_quality``, ``parse_errors``, ``ignored`` (types that do not
     make fixes: GSA, GSV, ZDA, other proprietary ...), ``late_sentences``,
-    ``epochs_without_gga``, ``bad_fields`` (a field that parses but cannot be true — a
+    ``epochs_without_gga``, ``implausible_fixes`` (a GGA whose position cannot be: latitude
+    beyond ±90°, longitude beyond ±181°, minutes ≥ 60, a hemisphere letter other than N/S or
+    E/W, a height that is not finite or outside ``HEIGHT_RANGE_M``), ``bad_fields`` (a field that parses but cannot be true — a
     satellite count that is not in 0..999, a speed that is negative, NaN or above
     ``MAX_SPEED_MPS``, a course outside 0-360° — is taken as absent: 0 satellites, no
     velocity).
@@ -366,7 +393,7 @@ class GnssDecoder:
         self.frame: LocalFrame | None = self.config.origin
         self._own = {k: 0 for k in (
             "fixes", "invalid_fixes", "below_min_quality", "parse_errors", "ignored", "late_sentences",
-            "epochs_without_gga", "bad_fields",
+            "epochs_without_gga", "implausible_fixes", "bad_fields",
         )}
         self._epoch: _Epoch | None = None
         self._expected: frozenset[str] | None = None
@@ -461,11 +488,18 @@ class GnssDecoder:
             self._own["below_min_quality"] += 1
             return None
         try:
-            lat, lon = math.radians(gga.latitude), math.radians(gga.longitude)
+            lat = _degrees(_field(gga, 1), _field(gga, 2), "NS", 90.0)
+            # Up to 181°: an antimeridian crossing written without wrapping (180°00.03′W,
+            # as the simulator's encoder does) is the same meridian as 179°59.97′E.
+            lon = _degrees(_field(gga, 3), _field(gga, 4), "EW", 181.0)
         except ValueError:
             self._own["parse_errors"] += 1
             return None
-        lla = np.array([lat, lon, altitude + (_number(_field(gga, 10)) or 0.0)])
+        height = altitude + (_number(_field(gga, 10)) or 0.0)
+        if lat is None or lon is None or not HEIGHT_RANGE_M[0] <= height <= HEIGHT_RANGE_M[1]:
+            self._own["implausible_fixes"] += 1
+            return None
+        lla = np.array([math.radians(lat), math.radians(lon), height])
         if self.frame is None:
             self.frame = LocalFrame(float(lla[0]), float(lla[1]), float(lla[2]))
         velocity, velocity_sigma = self._velocity(s)

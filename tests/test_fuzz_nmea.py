@@ -35,7 +35,9 @@ import math
 import numpy as np
 
 from estimator import FixQuality
-from links.nmea import GnssDecoder, GnssDecoderConfig, NmeaFramer, encode_sentence, nmea_checksum
+from links.nmea import (
+    HEIGHT_RANGE_M, GnssDecoder, GnssDecoderConfig, NmeaFramer, encode_sentence, nmea_checksum, seconds_of_day,
+)
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "nmea"
 CAPTURES = ("gpsd_ublox-zed-f9p-nmea.log", "gpsd_ublox-zed-f9r.log", "gpsd_nmea-rtk.log",
@@ -490,10 +492,12 @@ def test_the_flip_prefix_case_is_what_the_checksum_cannot_catch():
 # --- GNSS decoder: never raises, never emits a wrong value --------------------------------
 
 def check_fix(fix, config: GnssDecoderConfig) -> None:
-    """A fix the estimator may ingest: finite everywhere, lat/lon/height in range, σ ≥ the
-    floor, a valid quality at or above the configured minimum."""
+    """A fix the estimator may ingest: finite everywhere, lat/lon/height in range (longitude
+    to ±181°: an antimeridian crossing written unwrapped), σ ≥ the floor, a valid quality
+    at or above the configured minimum."""
     lat, lon, h = fix.lla
-    assert np.all(np.isfinite(fix.lla)) and abs(lat) <= math.pi / 2 and abs(lon) <= math.pi
+    assert np.all(np.isfinite(fix.lla)) and abs(lat) <= math.pi / 2 and abs(lon) <= math.radians(181.0)
+    assert HEIGHT_RANGE_M[0] <= h <= HEIGHT_RANGE_M[1]
     assert fix.position.shape == (3,) and np.all(np.isfinite(fix.position)) and math.isfinite(fix.t)
     assert fix.sigma.shape == (3,) and np.all(np.isfinite(fix.sigma)) and np.all(fix.sigma >= config.sigma_floor_m)
     assert fix.fix_quality != FixQuality.INVALID and fix.fix_quality >= config.min_fix_quality
@@ -535,3 +539,32 @@ def test_an_impossible_satellite_count_is_counted_and_read_as_zero(field):
 def test_an_impossible_speed_or_course_is_counted_and_gives_no_velocity(vtg):
     (fix,), c = one_fix(sentence("GGA"), sentence("VTG", **vtg))
     assert fix.velocity is None and c["bad_fields"] == 1
+
+
+
+@pytest.mark.parametrize("gga", [
+    {"f1": "9500.000"}, {"f1": "9000.0001"}, {"f1": "4861.5"}, {"f2": "X"}, {"f2": ""}, {"f2": "NS"},
+    {"f3": "20000.000"}, {"f3": "18100.0001"}, {"f3": "01160.0"}, {"f4": "Q"}, {"f4": "e"},
+    {"f8": "nan"}, {"f8": "inf"}, {"f8": "1e9"}, {"f8": "-5000"}, {"f10": "nan"}, {"f10": "-inf"}, {"f10": "1e9"},
+])
+def test_a_position_that_cannot_be_is_counted_never_emitted(gga):
+    fixes, c = one_fix(sentence("GGA", **gga))
+    assert fixes == [] and c["implausible_fixes"] == 1
+
+
+def test_pole_and_antimeridian_are_positions():
+    (fix,), _ = one_fix(sentence("GGA", f1="9000.000", f2="S", f3="18000.000", f4="W"))
+    np.testing.assert_allclose(fix.lla[:2], [-math.pi / 2, -math.pi])
+
+
+@pytest.mark.parametrize("hhmmss", ["256161", "240000", "236000", "235961", "123456e9", "12345", "12:34:56",
+                                    "1234567", "-12345", " 12345", "nan"])
+def test_a_time_that_is_not_a_time_of_day_is_refused(hhmmss):
+    assert seconds_of_day(hhmmss) is None
+    fixes, c = one_fix(sentence("GGA", hhmmss))
+    assert fixes == [] and c["invalid_fixes"] == 1
+
+
+def test_times_of_day_parse_exactly():
+    assert seconds_of_day("235960.50") == 86400.5  # a leap second
+    assert seconds_of_day("000000") == 0.0 and seconds_of_day("123519.") == 45319.0
