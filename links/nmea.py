@@ -29,6 +29,10 @@ HEIGHT_RANGE_M = (-1000.0, 50_000.0)
 """Ellipsoidal heights a fix may have (m): below the Dead Sea shore (-430 m) over the
 deepest geoid low (-106 m) with margin, up to the u-blox airborne limit of 50 km."""
 
+MAX_SIGMA_M = 1e6
+"""Largest 1-σ position accuracy taken as a number (m): beyond it (or negative, NaN) a GST,
+``PUBX,00`` or HDOP field is corrupted."""
+
 MAX_SPEED_MPS = 515.0
 """1000 knots, the fastest ground speed taken as real (receivers stop reporting above it
 under the COCOM limits): a faster one is a corrupted field."""
@@ -329,6 +333,11 @@ def _field(msg: pynmea2.NMEASentence, index: int) -> str:
     return msg.data[index] if index < len(msg.data) else ""
 
 
+def _checked_sigma(e: float, n: float, u: float) -> tuple[tuple[float, float, float], bool]:
+    """(σ ENU, whether each is in [0, ``MAX_SIGMA_M``]: not negative, NaN or absurd)."""
+    return (e, n, u), all(0.0 <= x <= MAX_SIGMA_M for x in (e, n, u))
+
+
 def _number(text: str) -> float | None:
     try:
         return float(text) if text else None
@@ -378,11 +387,13 @@ class GnssDecoder:
     Counters (plus the framer's): ``fixes``, ``invalid_fixes`` (quality 0/unknown or no
     position), ``below_min_quality``, ``parse_errors``, ``ignored`` (types that do not
     make fixes: GSA, GSV, ZDA, other proprietary ...), ``late_sentences``,
-    ``epochs_without_gga``, ``implausible_fixes`` (a GGA whose position cannot be: latitude
-    beyond ±90°, longitude beyond ±181°, minutes ≥ 60, a hemisphere letter other than N/S or
-    E/W, a height that is not finite or outside ``HEIGHT_RANGE_M``), ``bad_fields`` (a field that parses but cannot be true — a
-    satellite count that is not in 0..999, a speed that is negative, NaN or above
-    ``MAX_SPEED_MPS``, a course outside 0-360° — is taken as absent: 0 satellites, no
+    ``epochs_without_gga``, ``implausible_fixes`` (a GGA whose position cannot be:
+    latitude beyond ±90°, longitude beyond ±181°, minutes ≥ 60, a hemisphere letter other
+    than N/S or E/W, a height that is not finite or outside ``HEIGHT_RANGE_M``),
+    ``bad_fields`` (a field that parses but cannot be true — a satellite count outside
+    0..999, a GST/``PUBX,00`` σ that is negative, NaN or above ``MAX_SIGMA_M``, an HDOP
+    that is not positive, a speed that is negative, NaN or above ``MAX_SPEED_MPS``, a
+    course outside 0-360° — is taken as absent: 0 satellites, σ from the next source, no
     velocity).
     """
 
@@ -516,19 +527,30 @@ class GnssDecoder:
         )
 
     def _sigma(self, s: dict[str, pynmea2.NMEASentence], quality: FixQuality) -> np.ndarray:
+        """1-σ ENU (3,) m from the first source the epoch has whose values can be true (σ in
+        [0, ``MAX_SIGMA_M``], HDOP > 0); a source with values that cannot is counted
+        (``bad_fields``) and the next one used, down to HDOP 1."""
+        h, v = self.config.nominal_sigma(quality)
+        sources: list[tuple[tuple[float, float, float], bool]] = []  # (σ, can be true)
         gst = s.get("GST")
         if gst is not None:
             lat_s, lon_s, alt_s = (_number(_field(gst, i)) for i in (5, 6, 7))
             if None not in (lat_s, lon_s, alt_s):
-                return np.array([lon_s, lat_s, alt_s])
+                sources.append(_checked_sigma(lon_s, lat_s, alt_s))
         pubx = s.get("PUBX")
         if pubx is not None:
             h_acc, v_acc = _number(pubx.h_acc), _number(pubx.v_acc)
             if h_acc is not None and v_acc is not None:
-                return np.array([h_acc / math.sqrt(2.0), h_acc / math.sqrt(2.0), v_acc])
-        hdop = _number(_field(s["GGA"], 7)) or 1.0
-        h, v = self.config.nominal_sigma(quality)
-        return hdop * np.array([h, h, v])
+                sources.append(_checked_sigma(h_acc / math.sqrt(2.0), h_acc / math.sqrt(2.0), v_acc))
+        hdop = _number(_field(s["GGA"], 7))
+        if hdop is not None:
+            sigma, ok = _checked_sigma(hdop * h, hdop * h, hdop * v)
+            sources.append((sigma, ok and hdop > 0.0))  # HDOP 0 would claim the floor σ
+        for sigma, ok in sources:
+            if ok:
+                return np.array(sigma)
+            self._own["bad_fields"] += 1
+        return np.array([h, h, v])
 
     def _satellites(self, gga: pynmea2.NMEASentence) -> int:
         n = _number(_field(gga, 6))

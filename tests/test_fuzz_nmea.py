@@ -568,3 +568,25 @@ def test_a_time_that_is_not_a_time_of_day_is_refused(hhmmss):
 def test_times_of_day_parse_exactly():
     assert seconds_of_day("235960.50") == 86400.5  # a leap second
     assert seconds_of_day("000000") == 0.0 and seconds_of_day("123519.") == 45319.0
+
+
+
+@pytest.mark.parametrize("gst", [{"f5": "-0.5"}, {"f6": "nan"}, {"f7": "inf"}, {"f5": "1e9"}, {"f6": "-inf"}])
+def test_an_impossible_gst_sigma_is_counted_and_hdop_used_instead(gst):
+    (fix,), c = one_fix(sentence("GGA", f7="2.0"), sentence("GST", **gst))
+    h, v = GnssDecoderConfig().sigma_rtk_fixed_m
+    np.testing.assert_allclose(fix.sigma, [2.0 * h, 2.0 * h, 2.0 * v])
+    assert c["bad_fields"] == 1
+
+
+@pytest.mark.parametrize("hdop", ["0", "-1", "nan", "inf", "1e300"])
+def test_an_impossible_hdop_is_counted_and_the_nominal_sigma_used(hdop):
+    (fix,), c = one_fix(sentence("GGA", f7=hdop))
+    h, v = GnssDecoderConfig().sigma_rtk_fixed_m
+    np.testing.assert_allclose(fix.sigma, [h, h, v])
+    assert c["bad_fields"] == 1
+
+
+def test_an_impossible_pubx_accuracy_falls_back_to_hdop():
+    (fix,), c = one_fix(sentence("GGA", f7="2.0"), sentence("PUBX", f8="nan", f9="3"))
+    assert fix.sigma[0] == pytest.approx(2.0 * GnssDecoderConfig().sigma_rtk_fixed_m[0]) and c["bad_fields"] == 1
