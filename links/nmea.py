@@ -393,8 +393,8 @@ class GnssDecoder:
     ``bad_fields`` (a field that parses but cannot be true — a satellite count outside
     0..999, a GST/``PUBX,00`` σ that is negative, NaN or above ``MAX_SIGMA_M``, an HDOP
     that is not positive, a speed that is negative, NaN or above ``MAX_SPEED_MPS``, a
-    course outside 0-360° — is taken as absent: 0 satellites, σ from the next source, no
-    velocity).
+    course outside 0-360°, an RMC date that is no date (32 Feb) — is taken as absent: 0
+    satellites, σ from the next source, no velocity, the last date).
     """
 
     def __init__(self, config: GnssDecoderConfig | None = None) -> None:
@@ -482,9 +482,13 @@ class GnssDecoder:
         s = epoch.sentences
         gga = s["GGA"]
         rmc = s.get("RMC")
-        if rmc is not None and rmc.datestamp is not None and not isinstance(rmc.datestamp, str):
-            self._date = rmc.datestamp
-        elif self._date is not None and epoch.tod < self._last_tod - 43200.0:
+        date = None if rmc is None else rmc.datestamp  # pynmea2: a date, None, or text it cannot read
+        if isinstance(date, str):
+            self._own["bad_fields"] += 1
+            date = None
+        if date is not None:
+            self._date = date
+        elif self._date is not None and epoch.tod < self._last_tod - 43200.0 and self._date < _dt.date.max:
             self._date += _dt.timedelta(days=1)
         self._last_tod = epoch.tod
         try:

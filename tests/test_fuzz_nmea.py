@@ -20,19 +20,18 @@ digit) is changed, removed or has bytes inserted, or when its body is longer tha
 """
 from __future__ import annotations
 
+import datetime as dt
+import math
 import random
 import re
 import time
 from collections import Counter
 from pathlib import Path
 
+import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
-import math
-
-import numpy as np
 
 from estimator import FixQuality
 from links.nmea import (
@@ -590,3 +589,23 @@ def test_an_impossible_hdop_is_counted_and_the_nominal_sigma_used(hdop):
 def test_an_impossible_pubx_accuracy_falls_back_to_hdop():
     (fix,), c = one_fix(sentence("GGA", f7="2.0"), sentence("PUBX", f8="nan", f9="3"))
     assert fix.sigma[0] == pytest.approx(2.0 * GnssDecoderConfig().sigma_rtk_fixed_m[0]) and c["bad_fields"] == 1
+
+
+
+@pytest.mark.parametrize("date", ["320219", "290223", "000000", "311399", "31022a", "1x1170"])
+def test_an_rmc_date_that_is_no_date_is_counted_and_the_last_date_kept(date):
+    decoder = GnssDecoder()
+    stream = sentence("GGA", "120000.00") + sentence("RMC", "120000.00", f8="010124")
+    stream += sentence("GGA", "120001.00") + sentence("RMC", "120001.00", f8=date) + sentence("GST", "120002.00")
+    first, second = decoder.decode(0.0, stream)
+    assert second.utc_time - first.utc_time == 1.0 and decoder.counters["bad_fields"] == 1
+    assert dt.datetime.fromtimestamp(second.utc_time, dt.timezone.utc).date() == dt.date(2024, 1, 1)
+
+
+def test_midnight_rollovers_without_a_date_stop_at_the_last_date():
+    decoder = GnssDecoder()
+    decoder.decode(0.0, sentence("GGA", "235959.00") + sentence("RMC", "235959.00", f8="311268")
+                   + sentence("GST", "000000.00"))
+    decoder._date = dt.date.max  # as after 2.9 million rollovers with no RMC date
+    (fix,) = decoder.decode(1.0, sentence("GGA", "000000.50") + sentence("GST", "000001.00"))
+    assert fix.utc_time == (dt.date.max - dt.date(1970, 1, 1)).days * 86400.0 + 0.5
