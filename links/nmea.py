@@ -295,6 +295,15 @@ class GnssDecoderConfig:
 _FIX_TYPES = frozenset({"GGA", "RMC", "VTG", "GST", "PUBX"})
 """Sentence types that contribute to a fix (``PUBX`` means ``PUBX,00``)."""
 
+_MIN_FIELDS = {"GGA": 12, "RMC": 10, "VTG": 8, "GST": 8, "PUBX": 12}
+"""Fewest data fields (pynmea2's ``data``) a fix-contributing sentence must have: every
+field the decoder reads and the one after it. A bit flip that turns a ``.`` into ``*``
+before two hex digits cuts a sentence short, and the checksum of what is left matches one
+time in 256 (7 of the 1,014,264 single-bit flips of the real captures; one left a Trimble
+GGA without its geoid separation: 31 m of height). Cut inside a field the decoder reads,
+such a sentence has too few fields. GST has no field after σ up, so a cut inside that
+last field stays undetectable."""
+
 
 _HHMMSS = re.compile(r"([0-9]{2})([0-9]{2})([0-9]{2}(?:\.[0-9]*)?)")
 _ANGLE = re.compile(r"([0-9]+)([0-9]{2}\.[0-9]+)")
@@ -430,6 +439,9 @@ class GnssDecoder:
                 continue
             if kind == "PUBX" and _field(msg, 1) != "00":
                 self._own["ignored"] += 1
+                continue
+            if len(msg.data) < _MIN_FIELDS[kind]:
+                self._own["invalid_fixes" if kind == "GGA" else "parse_errors"] += 1
                 continue
             self._add(t, kind, msg, out)
         return out

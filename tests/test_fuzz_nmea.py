@@ -609,3 +609,24 @@ def test_midnight_rollovers_without_a_date_stop_at_the_last_date():
     decoder._date = dt.date.max  # as after 2.9 million rollovers with no RMC date
     (fix,) = decoder.decode(1.0, sentence("GGA", "000000.50") + sentence("GST", "000001.00"))
     assert fix.utc_time == (dt.date.max - dt.date(1970, 1, 1)).days * 86400.0 + 0.5
+
+
+
+@pytest.mark.parametrize("sent, flipped", [
+    # Real sentences (Trimble, F9P) and the one flip ('.' -> '*') that leaves a prefix
+    # with a matching checksum.
+    ("$GPGGA,132829.30,4134.49937028,N,09345.03477333,W,2,09,1.0,279.525,M,-31.442,M,14.2,0133*49", "279*525"),
+    ("$GPRMC,132822.40,A,4134.49882154,N,09345.03335769,W,2.173,319.642,180320,11.5985,E,D*23", "W,2*173"),
+    ("$GPRMC,132826.30,A,4134.49954287,N,09345.03481928,W,0.511,334.110,180320,11.5985,E,D*29", "334*110"),
+    ("$GPGGA,132820.70,4134.49822493,N,09345.03347183,W,2,09,1.0,277.995,M,-31.442,M,7.6,0133*77", "132820*70"),
+    ("$GNGGA,004001.00,4552.65403,S,17030.00677,E,1,12,0.66,14.2,M,1.8,M,,*56", "4552*65"),
+])
+def test_a_sentence_cut_short_by_a_flip_never_becomes_part_of_a_fix(sent, flipped):
+    head, tail = flipped.split("*")
+    cut = sent.index(f"{head}.{tail}") + len(head)
+    corrupted = (sent[:cut] + "*" + sent[cut + 1 :]).encode() + b"\r\n"
+    assert NmeaFramer().feed(corrupted) == [sent[:cut] + "*" + tail[:2]]
+    good = sentence("GGA", sent.split(",")[1]) if "RMC" in sent else b""
+    fixes, c = one_fix(good, corrupted)
+    assert all(f.velocity is None and f.lla[2] == pytest.approx(1.8) for f in fixes)
+    assert c["invalid_fixes" if "GGA" in sent else "parse_errors"] == 1
