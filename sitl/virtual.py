@@ -59,14 +59,14 @@ from pathlib import Path
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from estimator.measurements import AttitudeSample, GnssFix, ImuSample, MagSample
+from estimator import AttitudeSample, GnssFix, ImuSample, MagSample
+from links import MagDecoderConfig, encode_gnss_epoch, encode_mag_line, px4_custom_mode
 from links.frames import enu_to_ned, q_enu_flu_to_ned_frd
-from links.mag import AXES, MagDecoderConfig, encode_mag_line
-from links.nmea import encode_gnss_epoch
+from links.mag import AXES
 
 from .fc import SP_VZ, FcMode
 from .vehicle import SimConfig, SimVehicle
-from .virtual_mavlink import MavlinkEndpoint, MavlinkPortConfig, Px4AutoMode, Px4MainMode, px4_custom_mode
+from .virtual_mavlink import MavlinkInstance, MavlinkPortConfig, Px4AutoMode, Px4MainMode
 from .virtual_pty import PtyDevice
 from .world import P, Q, V
 
@@ -181,12 +181,12 @@ class VirtualVehicle:
         self._arrival_grids = tuple((s.rate_hz, s.latency) for s in (
             sim_config.imu, sim_config.attitude, sim_config.gnss, sim_config.mag))
         self._state_due = 0.0
-        self._links: list[MavlinkEndpoint] = []
+        self._links: list[MavlinkInstance] = []
         self._tmpdir: Path | None = None
         self.devices: dict[str, PtyDevice] = {}
         try:
             for name, port in (("companion", config.companion), ("gcs", config.gcs)):
-                self._links.append(MavlinkEndpoint(name, port, config.system_id, config.component_id))
+                self._links.append(MavlinkInstance(name, port, config.system_id, config.component_id))
             for name, path in (("gnss", config.gnss_pty), ("mag", config.mag_pty)):
                 if path is None:
                     if self._tmpdir is None:
@@ -595,7 +595,7 @@ class VirtualVehicle:
 
     # -------------------------------------------------------- incoming MAVLink
 
-    def _handle(self, link: MavlinkEndpoint, msg) -> None:
+    def _handle(self, link: MavlinkInstance, msg) -> None:
         kind = msg.get_type()
         target = getattr(msg, "target_system", 0)
         if target not in (0, self.config.system_id):
@@ -648,7 +648,7 @@ class VirtualVehicle:
         self.counters["setpoints"] += 1
         self.sim.set_setpoint(np.array([msg.body_roll_rate, -msg.body_pitch_rate, -msg.body_yaw_rate]), msg.thrust)
 
-    def _command(self, link: MavlinkEndpoint, msg, command: int, p: tuple) -> None:
+    def _command(self, link: MavlinkInstance, msg, command: int, p: tuple) -> None:
         handler = self._command_handlers.get(command)
         followups: list = []
         if handler is None:

@@ -1,10 +1,11 @@
-"""MAVLink plumbing of the virtual vehicle: PX4's custom-mode encoding, per-link stream
-tables, and a UDP endpoint that packs, batches and receives like a PX4 MAVLink instance.
+"""MAVLink plumbing of the virtual vehicle: PX4's mode numbers (their ``custom_mode``
+packing is ``links.px4_custom_mode``), per-link stream tables, and ``MavlinkInstance``, a
+UDP port that packs, batches and receives like one PX4 MAVLink instance.
 
 PX4 runs one MAVLink instance per link, each with its own stream rates (a "mode":
 ``onboard`` for the companion, ``normal`` for a GCS) changed by ``SET_MESSAGE_INTERVAL``
 on that link only. In SITL each instance binds a local UDP port and sends to a fixed
-remote port until a peer speaks, then replies to that peer's address. ``MavlinkEndpoint``
+remote port until a peer speaks, then replies to that peer's address. ``MavlinkInstance``
 does the same. Messages due in one loop iteration are packed into datagrams of at most
 ``MAX_DATAGRAM`` bytes (PX4 batches up to the MTU as well): one ``sendto`` per datagram
 instead of one per message.
@@ -43,16 +44,6 @@ class Px4AutoMode(IntEnum):
     MISSION = 4
     RTL = 5
     LAND = 6
-
-
-def px4_custom_mode(main: int, sub: int = 0) -> int:
-    """HEARTBEAT ``custom_mode`` of a PX4 main/sub mode: main in byte 2, sub in byte 3."""
-    return (int(main) << 16) | (int(sub) << 24)
-
-
-def px4_mode_of(custom_mode: int) -> tuple[int, int]:
-    """(main, sub) from a HEARTBEAT ``custom_mode``."""
-    return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
 
 
 # Default stream rates (Hz) of PX4's onboard and normal MAVLink modes
@@ -120,7 +111,7 @@ class _Stream:
         return True
 
 
-class MavlinkEndpoint:
+class MavlinkInstance:
     """A PX4-like MAVLink instance on UDP: stream table, packing with its own sequence
     numbers, batched sending, non-blocking receive. Used by one thread."""
 

@@ -24,13 +24,12 @@ import serial
 from pymavlink.dialects.v20 import common as mavlink
 
 from estimator import quaternion as quat
+from links import MagDecoderConfig, nmea_checksum, px4_mode_name
 from links.frames import q_enu_flu_to_ned_frd
-from links.mag import MagDecoderConfig
-from links.nmea import nmea_checksum
 from sitl import SimConfig, hover_throttle
 from sitl.fc import FcMode
 from sitl.virtual import DeviceFault, VirtualVehicle, VirtualVehicleConfig
-from sitl.virtual_mavlink import MavlinkPortConfig, Px4AutoMode, Px4MainMode, px4_custom_mode, px4_mode_of
+from sitl.virtual_mavlink import MavlinkPortConfig, Px4AutoMode, Px4MainMode
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -127,11 +126,6 @@ def fly_vehicle(tmp_path):
         assert not summary["counters"]["handler_errors"], summary["counters"].get("last_handler_error")
 
 
-def test_px4_custom_mode_encoding():
-    assert px4_custom_mode(Px4MainMode.AUTO, Px4AutoMode.LOITER) == (4 << 16) | (3 << 24)
-    assert px4_mode_of(px4_custom_mode(Px4MainMode.OFFBOARD)) == (6, 0)
-
-
 def test_config_loads_from_toml_tables():
     from companion.config import ConfigError, build
 
@@ -151,7 +145,7 @@ def test_heartbeat_and_autopilot_version(fly_vehicle):
     assert hb.autopilot == mavlink.MAV_AUTOPILOT_PX4 and hb.type == mavlink.MAV_TYPE_QUADROTOR
     assert hb.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
     assert not hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
-    assert px4_mode_of(hb.custom_mode) == (Px4MainMode.AUTO, Px4AutoMode.LOITER)
+    assert px4_mode_name(hb.custom_mode) == "AUTO.LOITER"
     assert hb.get_srcSystem() == 1 and hb.get_srcComponent() == 1
 
     assert client.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION) == \
@@ -239,7 +233,7 @@ def test_offboard_needs_a_setpoint_stream(fly_vehicle):
     assert client.command(set_mode, custom, Px4MainMode.OFFBOARD) == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
     client.collect(1.0)
     assert client.command(set_mode, custom, Px4MainMode.OFFBOARD) == mavlink.MAV_RESULT_ACCEPTED
-    client.wait("HEARTBEAT", cond=lambda m: px4_mode_of(m.custom_mode) == (Px4MainMode.OFFBOARD, 0))
+    client.wait("HEARTBEAT", cond=lambda m: px4_mode_name(m.custom_mode) == "OFFBOARD")
     assert client.command(set_mode, custom, Px4MainMode.POSCTL) == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
     assert client.command(set_mode, custom, Px4MainMode.AUTO, Px4AutoMode.LOITER) == mavlink.MAV_RESULT_ACCEPTED
     assert vehicle.sim.fc.mode == FcMode.HOLD
@@ -261,7 +255,7 @@ def test_climb_then_offboard_loss_failsafe_lands_and_disarms(fly_vehicle, tmp_pa
 
     client.setpoint = None  # the companion goes silent: COM_OF_LOSS_T later the FC lands
     client.wait("HEARTBEAT", timeout=3.0,
-                cond=lambda m: px4_mode_of(m.custom_mode) == (Px4MainMode.AUTO, Px4AutoMode.LAND))
+                cond=lambda m: px4_mode_name(m.custom_mode) == "AUTO.LAND")
     client.wait("EXTENDED_SYS_STATE", timeout=1.0, cond=lambda m: m.landed_state == mavlink.MAV_LANDED_STATE_LANDING)
     client.wait("HEARTBEAT", timeout=8.0, cond=lambda m: not m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
     assert client.wait("EXTENDED_SYS_STATE").landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND
@@ -292,10 +286,10 @@ def test_takeoff_and_land_commands(fly_vehicle):
     # Take-off altitude AMSL (what MAVSDK sends): 1.5 m above home.
     target_alt = home.altitude * 1e-3 + 1.5
     assert client.command(mavlink.MAV_CMD_NAV_TAKEOFF, *[math.nan] * 6, target_alt) == mavlink.MAV_RESULT_ACCEPTED
-    client.wait("HEARTBEAT", cond=lambda m: px4_mode_of(m.custom_mode) == (Px4MainMode.AUTO, Px4AutoMode.TAKEOFF))
+    client.wait("HEARTBEAT", cond=lambda m: px4_mode_name(m.custom_mode) == "AUTO.TAKEOFF")
     client.wait("EXTENDED_SYS_STATE", timeout=2.0, cond=lambda m: m.landed_state == mavlink.MAV_LANDED_STATE_TAKEOFF)
     client.wait("HEARTBEAT", timeout=5.0,
-                cond=lambda m: px4_mode_of(m.custom_mode) == (Px4MainMode.AUTO, Px4AutoMode.LOITER))
+                cond=lambda m: px4_mode_name(m.custom_mode) == "AUTO.LOITER")
     client.collect(0.5)
     position = client.wait("GLOBAL_POSITION_INT")
     assert position.relative_alt * 1e-3 == pytest.approx(1.5, abs=0.15)  # holding there
@@ -388,19 +382,22 @@ def test_module_entry_prints_ports_and_stops_on_sigterm(tmp_path):
          "--mag-pty", str(tmp_path / "mag"), "--status-out", str(status), "--truth-out", str(truth)],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )
+    out = ""
     try:
-        end = time.monotonic() + 30.0
+        # Normally ~2 s; a numba cache invalidated by an edited kernel recompiles first.
+        end = time.monotonic() + 90.0
         while not status.exists():
             assert proc.poll() is None and time.monotonic() < end, "vehicle did not come up"
             time.sleep(0.05)
         info = json.loads(status.read_text())
         assert info["ptys"]["gnss"] == str(tmp_path / "gnss") and Path(info["ptys"]["gnss"]).is_symlink()
-        assert sink.wait("HEARTBEAT", timeout=5.0).autopilot == mavlink.MAV_AUTOPILOT_PX4
+        assert sink.wait("HEARTBEAT", timeout=10.0).autopilot == mavlink.MAV_AUTOPILOT_PX4
         proc.send_signal(signal.SIGTERM)
         out, _ = proc.communicate(timeout=15.0)
+    except (AssertionError, subprocess.TimeoutExpired) as e:
+        proc.kill()
+        raise AssertionError(f"{e}\nvehicle output:\n{proc.communicate()[0]}") from e
     finally:
-        if proc.poll() is None:
-            proc.kill()
         sink.close()
     assert proc.returncode == 0, out
     assert f"-> 127.0.0.1:{sink.port}" in out and str(tmp_path / "gnss") in out
