@@ -19,7 +19,7 @@ from functools import reduce
 import numpy as np
 import pynmea2
 
-from estimator.geodesy import LocalFrame
+from estimator.geodesy import LocalFrame, geodetic_to_ecef
 from estimator.measurements import FixQuality, GnssFix
 
 KNOTS_PER_MPS = 3600.0 / 1852.0
@@ -36,6 +36,13 @@ MAX_SIGMA_M = 1e6
 MAX_SPEED_MPS = 515.0
 """1000 knots, the fastest ground speed taken as real (receivers stop reporting above it
 under the COCOM limits): a faster one is a corrupted field."""
+
+JUMP_MARGIN_M = 1000.0
+"""Distance beyond ``max_speed_mps`` × the time between two fixes at which the second is
+an impossible jump: larger than any solution error a receiver reports as a fix (a
+single-point fix in a street canyon is off by tens of metres), smaller than the error of
+a corrupted degree or minute digit (1′ of latitude is 1.85 km). Smaller glitches are the
+estimator's innovation gate's to reject."""
 
 NOMINAL_SIGMA_M: dict[FixQuality, tuple[float, float]] = {
     FixQuality.SINGLE: (2.5, 5.0),
@@ -254,6 +261,10 @@ class GnssDecoderConfig:
     (all three, degrees and ellipsoidal metres) or None for the first accepted fix.
     ``sigma_*_m``: (horizontal per axis, vertical) 1-σ of each solution type at HDOP 1,
     used as HDOP × nominal when an epoch has neither GST nor ``PUBX,00``.
+    ``max_speed_mps``: the fastest the antenna can move; a fix farther than
+    ``max_speed_mps`` × Δt + ``JUMP_MARGIN_M`` from the last one is an impossible jump,
+    refused and counted (``jumps``). None: no such check, the estimator's gate alone
+    judges positions.
     """
 
     latency_s: float = field(default=0.0, metadata={"range": (0.0, 2.0), "unit": "s"})
@@ -276,6 +287,7 @@ class GnssDecoderConfig:
     sigma_dead_reckoning_m: tuple[float, float] = field(
         default=NOMINAL_SIGMA_M[FixQuality.DEAD_RECKONING], metadata={"range": (0.0, 1000.0), "unit": "m"})
     max_sentence_length: int = field(default=1024, metadata={"range": (82, 65536), "unit": "characters"})
+    max_speed_mps: float | None = field(default=None, metadata={"range": (1.0, MAX_SPEED_MPS), "unit": "m/s"})
 
     def __post_init__(self) -> None:
         origin = (self.origin_lat_deg, self.origin_lon_deg, self.origin_height_m)
@@ -398,7 +410,8 @@ class GnssDecoder:
     make fixes: GSA, GSV, ZDA, other proprietary ...), ``late_sentences``,
     ``epochs_without_gga``, ``implausible_fixes`` (a GGA whose position cannot be:
     latitude beyond ±90°, longitude beyond ±181°, minutes ≥ 60, a hemisphere letter other
-    than N/S or E/W, a height that is not finite or outside ``HEIGHT_RANGE_M``),
+    than N/S or E/W, a height that is not finite or outside ``HEIGHT_RANGE_M``), ``jumps``
+    (with ``max_speed_mps``: a position that moved impossibly fast, see ``_jumped``),
     ``bad_fields`` (a field that parses but cannot be true — a satellite count outside
     0..999, a GST/``PUBX,00`` σ that is negative, NaN or above ``MAX_SIGMA_M``, an HDOP
     that is not positive, a speed that is negative, NaN or above ``MAX_SPEED_MPS``, a
@@ -413,13 +426,17 @@ class GnssDecoder:
         self.frame: LocalFrame | None = self.config.origin
         self._own = {k: 0 for k in (
             "fixes", "invalid_fixes", "below_min_quality", "parse_errors", "ignored", "late_sentences",
-            "epochs_without_gga", "implausible_fixes", "bad_fields",
+            "epochs_without_gga", "implausible_fixes", "jumps", "bad_fields",
         )}
         self._epoch: _Epoch | None = None
         self._expected: frozenset[str] | None = None
         self._seen: set[str] = set()
         self._date: _dt.date | None = None
         self._last_tod = 0.0
+        # (ECEF position, UTC time of day) of the last emitted fix and of the last one
+        # refused as an impossible jump from it.
+        self._last: tuple[np.ndarray, float] | None = None
+        self._refused: tuple[np.ndarray, float] | None = None
 
     @property
     def counters(self) -> dict[str, int]:
@@ -527,6 +544,9 @@ class GnssDecoder:
             self._own["implausible_fixes"] += 1
             return None
         lla = np.array([math.radians(lat), math.radians(lon), height])
+        if c.max_speed_mps is not None and self._jumped(lla, epoch.tod, c.max_speed_mps):
+            self._own["jumps"] += 1
+            return None
         if self.frame is None:
             self.frame = LocalFrame(float(lla[0]), float(lla[1]), float(lla[2]))
         velocity, velocity_sigma = self._velocity(s)
@@ -567,6 +587,25 @@ class GnssDecoder:
                 return np.array(sigma)
             self._own["bad_fields"] += 1
         return np.array([h, h, v])
+
+    def _jumped(self, lla: np.ndarray, tod: float, max_speed: float) -> bool:
+        """True if ``lla`` is out of reach (``max_speed`` × Δt + ``JUMP_MARGIN_M``, Δt from
+        the UTC times of day) of the last emitted fix and of the last refused one.
+        Two fixes in a row that agree with each other are believed, so one corrupted fix
+        costs only itself and a real relocation one fix (never a lock-out)."""
+        ecef = geodetic_to_ecef(lla)
+
+        def reachable(ref: tuple[np.ndarray, float] | None) -> bool:
+            if ref is None:
+                return False
+            dt = (tod - ref[1]) % 86400.0
+            return float(np.linalg.norm(ecef - ref[0])) <= max_speed * dt + JUMP_MARGIN_M
+
+        if self._last is None or reachable(self._last) or reachable(self._refused):
+            self._last, self._refused = (ecef, tod), None
+            return False
+        self._refused = (ecef, tod)
+        return True
 
     def _satellites(self, gga: pynmea2.NMEASentence) -> int:
         n = _number(_field(gga, 6))

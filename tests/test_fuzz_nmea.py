@@ -630,3 +630,44 @@ def test_a_sentence_cut_short_by_a_flip_never_becomes_part_of_a_fix(sent, flippe
     fixes, c = one_fix(good, corrupted)
     assert all(f.velocity is None and f.lla[2] == pytest.approx(1.8) for f in fixes)
     assert c["invalid_fixes" if "GGA" in sent else "parse_errors"] == 1
+
+
+
+JUMP_CHECKED = GnssDecoderConfig(max_speed_mps=100.0)
+
+
+def track(offsets_deg: list[float], dt_s: float = 0.1) -> tuple[list, dict[str, int]]:
+    """Fixes of a stationary receiver whose latitude is off by ``offsets_deg[k]`` at epoch k
+    (jump check at 100 m/s)."""
+    decoder = GnssDecoder(JUMP_CHECKED)
+    stream = b""
+    for k, off in enumerate(offsets_deg):
+        t = 43200.0 + k * dt_s
+        hhmmss = f"{int(t // 3600):02d}{int(t % 3600 // 60):02d}{t % 60:05.2f}"
+        deg = 48.0 + off
+        stream += sentence("GGA", hhmmss, f1=f"{int(deg):02d}{(deg % 1) * 60:011.8f}")
+    fixes = decoder.decode(0.0, stream + sentence("GST", "235959.00"))
+    return [round(math.degrees(f.lla[0]) - 48.0, 6) for f in fixes], decoder.counters
+
+
+def test_an_impossible_jump_is_counted_and_costs_only_itself():
+    lats, c = track([0.0, 0.0, 1.0, 0.0, 0.0])  # 111 km in 0.1 s
+    assert lats == [0.0, 0.0, 0.0, 0.0] and c["jumps"] == 1
+
+
+def test_a_relocation_is_believed_from_its_second_fix():
+    lats, c = track([0.0, 0.0, 1.0, 1.0, 1.0])
+    assert lats == [0.0, 0.0, 1.0, 1.0] and c["jumps"] == 1
+
+
+def test_glitches_within_reach_and_moves_after_an_outage_are_passed_on():
+    lats, c = track([0.0, 0.00005, 0.0], dt_s=0.1)  # 5.6 m: the estimator's gate decides
+    assert lats == [0.0, 0.00005, 0.0] and c["jumps"] == 0
+    lats, c = track([0.0, 0.09], dt_s=100.0)  # 10 km in 100 s: reachable at 100 m/s
+    assert lats == [0.0, 0.09] and c["jumps"] == 0
+
+
+def test_without_max_speed_positions_are_not_judged():
+    decoder = GnssDecoder()
+    stream = sentence("GGA", "120000.00") + sentence("GGA", "120000.10", f1="5807.038") + sentence("GST", "120001.00")
+    assert len(decoder.decode(0.0, stream)) == 2 and decoder.counters["jumps"] == 0
