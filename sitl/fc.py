@@ -8,9 +8,17 @@ runs inside the vehicle kernel between events.
 
 Rate loop: ``alpha = Kp e + I + Kd (alpha_ff - d(gyro)/dt) + alpha_ff``, in angular
 acceleration (rad/s², so gains are independent of the airframe), times the inertia for the
-torque. D acts on the measurement through a first-order low-pass (no kick on setpoint
-steps); the optional reference angular acceleration ``alpha_ff`` is the setpoint's
-derivative, so it also turns D into a D on the error and a ramp is tracked without lag.
+torque. The gyro is filtered like PX4's ``VehicleAngularVelocity``: the rate that P and I
+see through a 2nd-order Butterworth low-pass at ``gyro_cutoff_hz`` (IMU_GYRO_CUTOFF), D
+the derivative of the unfiltered gyro through its own at ``d_cutoff_hz``
+(IMU_DGYRO_CUTOFF). Without them a noisy gyro goes straight into the torque (a P gain of
+120 /s turns 1 rad/s of noise per sample into 120 rad/s² of angular acceleration, the
+unfiltered derivative into far more), saturates the mixer and shakes the hovering vehicle.
+The gains are tuned with the filters in the loop: the filter's lag made the previous roll /
+pitch P of 200 /s overshoot a rate step by 25 %; 120 /s rises in 28 ms with 1.4 %.
+D acts on the measurement (no kick on setpoint steps); the optional reference angular
+acceleration ``alpha_ff`` is the setpoint's derivative, so it also turns D into a D on the
+error and a ramp is tracked with only the filter's group delay (5.6 ms at 40 Hz) left.
 The integrator is clamped, frozen on an axis whose output the mixer saturated in the
 direction of the error, and reset while the vehicle rests on the ground (PX4's landed
 state).
@@ -50,16 +58,30 @@ SP_RATES, SP_THRUST, SP_FF, SP_VZ = 0, 3, 4, 7
 N_SETPOINT = 8
 
 # FC state vector layout.
-# Integrator (3), filtered gyro derivative (3), previous gyro (3), mixer saturation (3).
-_I, _DF, _GPREV, _SAT, _VZ_INT, _HAS_PREV = 0, 3, 6, 9, 12, 13
-N_FC_STATE = 14
+# Integrator (3), filtered gyro derivative (3), previous gyro (3), mixer saturation (3),
+# vertical-velocity integrator, "previous gyro valid" flag, filtered rate (3), the two
+# biquads' delay elements (3 axes x 2 each: rate filter, derivative filter).
+_I, _DF, _GPREV, _SAT, _VZ_INT, _HAS_PREV, _RF, _RATE_Z, _D_Z = 0, 3, 6, 9, 12, 13, 14, 17, 23
+N_FC_STATE = 29
 
 # FC parameter vector layout.
 _KP, _KI, _KD, _ILIM = 0, 3, 6, 9
-(_D_ALPHA, _GYRO_SIGMA, _DT, _LEVEL_P, _VZ_P, _VZ_I, _VZ_ILIM, _CURVE, _FMIN, _FMAX,
- _MASS, _G) = range(12, 24)
-_J, _RATE_MAX = 24, 27
-N_FC_PARAMS = 30
+(_GYRO_SIGMA, _DT, _LEVEL_P, _VZ_P, _VZ_I, _VZ_ILIM, _CURVE, _FMIN, _FMAX, _MASS, _G) = range(12, 23)
+_J, _RATE_MAX = 23, 26
+# Biquad coefficients [b0, b1, b2, a1, a2] of the rate and the derivative low-pass.
+_RATE_LPF, _D_LPF = 29, 34
+N_FC_PARAMS = 39
+
+
+def butterworth2(sample_hz: float, cutoff_hz: float) -> np.ndarray:
+    """``[b0, b1, b2, a1, a2]`` of a 2nd-order Butterworth low-pass (bilinear transform,
+    cutoff pre-warped), as PX4's ``LowPassFilter2p``; ``cutoff_hz = 0`` passes through."""
+    if cutoff_hz <= 0.0:
+        return np.array([1.0, 0.0, 0.0, 0.0, 0.0])
+    w = np.tan(np.pi * cutoff_hz / sample_hz)
+    c = 1.0 + np.sqrt(2.0) * w + w * w
+    b0 = w * w / c
+    return np.array([b0, 2.0 * b0, b0, 2.0 * (w * w - 1.0) / c, (1.0 - np.sqrt(2.0) * w + w * w) / c])
 
 
 @dataclass(frozen=True)
@@ -68,11 +90,13 @@ class FcConfig:
     (roll, pitch, yaw): P 1/s, I 1/s², D dimensionless, I limit rad/s²."""
 
     rate_hz: float = field(default=1000.0, metadata={"range": (400.0, 8000.0), "unit": "Hz"})
-    rate_p: tuple[float, float, float] = field(default=(200.0, 200.0, 120.0), metadata={"range": (0.0, 1000.0), "unit": "1/s"})
+    rate_p: tuple[float, float, float] = field(default=(120.0, 120.0, 120.0), metadata={"range": (0.0, 1000.0), "unit": "1/s"})
     rate_i: tuple[float, float, float] = field(default=(40.0, 40.0, 20.0), metadata={"range": (0.0, 10000.0), "unit": "1/s^2"})
     rate_d: tuple[float, float, float] = field(default=(2.5, 2.5, 2.0), metadata={"range": (0.0, 10.0), "unit": ""})
     rate_i_limit: tuple[float, float, float] = field(default=(100.0, 100.0, 50.0), metadata={"range": (0.0, 10000.0), "unit": "rad/s^2"})
-    d_cutoff_hz: float = field(default=30.0, metadata={"range": (1.0, 1000.0), "unit": "Hz"})
+    # PX4 IMU_GYRO_CUTOFF / IMU_DGYRO_CUTOFF defaults; 0 turns a filter off.
+    gyro_cutoff_hz: float = field(default=40.0, metadata={"range": (0.0, 1000.0), "unit": "Hz"})
+    d_cutoff_hz: float = field(default=30.0, metadata={"range": (0.0, 1000.0), "unit": "Hz"})
     gyro_noise: float = field(default=np.radians(1.0), metadata={"range": (0.0, 1.0), "unit": "rad/s"})
     # COM_OF_LOSS_T: setpoint silence after which offboard is lost.
     offboard_loss_timeout: float = field(default=0.5, metadata={"range": (0.01, 60.0), "unit": "s"})
@@ -85,6 +109,11 @@ class FcConfig:
     vz_i_limit: float = field(default=4.0, metadata={"range": (0.0, 30.0), "unit": "m/s^2"})
     thrust_curve: float = field(default=0.0, metadata={"range": (0.0, 0.99), "unit": ""})
 
+    def __post_init__(self) -> None:
+        for name in ("gyro_cutoff_hz", "d_cutoff_hz"):
+            if getattr(self, name) >= 0.5 * self.rate_hz:
+                raise ValueError(f"{name} = {getattr(self, name)} Hz must be below half of rate_hz = {self.rate_hz} Hz")
+
 
 def fc_parameters(config: FcConfig, vehicle: VehicleParams) -> np.ndarray:
     """Flat parameter vector ``fc_tick`` reads, (N_FC_PARAMS,)."""
@@ -94,8 +123,8 @@ def fc_parameters(config: FcConfig, vehicle: VehicleParams) -> np.ndarray:
     prm[_KI : _KI + 3] = config.rate_i
     prm[_KD : _KD + 3] = config.rate_d
     prm[_ILIM : _ILIM + 3] = config.rate_i_limit
-    rc = 1.0 / (2.0 * np.pi * config.d_cutoff_hz)
-    prm[_D_ALPHA] = dt / (dt + rc)
+    prm[_RATE_LPF : _RATE_LPF + 5] = butterworth2(config.rate_hz, config.gyro_cutoff_hz)
+    prm[_D_LPF : _D_LPF + 5] = butterworth2(config.rate_hz, config.d_cutoff_hz)
     prm[_GYRO_SIGMA] = config.gyro_noise
     prm[_DT] = dt
     prm[_LEVEL_P] = config.level_p
@@ -175,9 +204,48 @@ def _level_command(x: np.ndarray, vz_ref: float, fs: np.ndarray, prm: np.ndarray
 
 
 @numba.njit(cache=True)
+def _biquad(c: np.ndarray, z: np.ndarray, x: float) -> float:
+    """One sample ``x`` through the biquad ``c`` = [b0, b1, b2, a1, a2] (direct form II,
+    delay elements ``z`` (2,) updated in place)."""
+    w = x - c[3] * z[0] - c[4] * z[1]
+    y = c[0] * w + c[1] * z[0] + c[2] * z[1]
+    z[1] = z[0]
+    z[0] = w
+    return y
+
+
+@numba.njit(cache=True)
+def _biquad_settle(c: np.ndarray, z: np.ndarray, x: float) -> None:
+    """Delay elements ``z`` of the steady state at constant input ``x`` (output ``x``)."""
+    z[0] = x / (1.0 + c[3] + c[4])
+    z[1] = z[0]
+
+
+@numba.njit(cache=True)
+def _read_gyro(fs: np.ndarray, prm: np.ndarray, gyro: np.ndarray) -> None:
+    """Run the gyro filters on a new sample (3,): filtered rate and filtered derivative
+    into ``fs``. The first sample after the motors were off settles them on it at rest."""
+    rate_c = prm[_RATE_LPF : _RATE_LPF + 5]
+    d_c = prm[_D_LPF : _D_LPF + 5]
+    dt = prm[_DT]
+    for i in range(3):
+        zr = fs[_RATE_Z + 2 * i : _RATE_Z + 2 * i + 2]
+        zd = fs[_D_Z + 2 * i : _D_Z + 2 * i + 2]
+        if fs[_HAS_PREV] > 0.0:
+            d_raw = (gyro[i] - fs[_GPREV + i]) / dt
+        else:
+            _biquad_settle(rate_c, zr, gyro[i])
+            _biquad_settle(d_c, zd, 0.0)
+            d_raw = 0.0
+        fs[_RF + i] = _biquad(rate_c, zr, gyro[i])
+        fs[_DF + i] = _biquad(d_c, zd, d_raw)
+        fs[_GPREV + i] = gyro[i]
+    fs[_HAS_PREV] = 1.0
+
+
+@numba.njit(cache=True)
 def _reset(fs: np.ndarray) -> None:
     fs[_I : _I + 3] = 0.0
-    fs[_DF : _DF + 3] = 0.0
     fs[_SAT : _SAT + 3] = 0.0
     fs[_VZ_INT] = 0.0
 
@@ -197,14 +265,13 @@ def fc_tick(mode: int, sp: np.ndarray, fs: np.ndarray, prm: np.ndarray, x: np.nd
     gyro = np.empty(3)
     for i in range(3):
         gyro[i] = x[10 + i] + sigma * noise[i]
+    _read_gyro(fs, prm, gyro)
     rates = np.empty(3)
     ff = np.zeros(3)
     if mode == LEVEL:
         if on_ground and sp[SP_VZ] <= 0.0:
             # Armed on the ground and not asked to climb: idle, nothing integrates.
             _reset(fs)
-            fs[_GPREV : _GPREV + 3] = gyro
-            fs[_HAS_PREV] = 1.0
             f_target[:] = fmin
             return
         thrust = _level_command(x, sp[SP_VZ], fs, prm, rates)
@@ -216,12 +283,9 @@ def fc_tick(mode: int, sp: np.ndarray, fs: np.ndarray, prm: np.ndarray, x: np.nd
     if on_ground:
         fs[_I : _I + 3] = 0.0
     dt = prm[_DT]
-    alpha = prm[_D_ALPHA]
     torque = np.empty(3)
     for i in range(3):
-        e = rates[i] - gyro[i]
-        d_raw = (gyro[i] - fs[_GPREV + i]) / dt if fs[_HAS_PREV] > 0.0 else 0.0
-        fs[_DF + i] += alpha * (d_raw - fs[_DF + i])
+        e = rates[i] - fs[_RF + i]
         # The reference's own derivative is ff: D then acts on the error derivative.
         acc = prm[_KP + i] * e + fs[_I + i] + prm[_KD + i] * (ff[i] - fs[_DF + i]) + ff[i]
         torque[i] = prm[_J + i] * acc
@@ -229,8 +293,6 @@ def fc_tick(mode: int, sp: np.ndarray, fs: np.ndarray, prm: np.ndarray, x: np.nd
         if not (fs[_SAT + i] > 0.0 and e * acc > 0.0):
             lim = prm[_ILIM + i]
             fs[_I + i] = min(max(fs[_I + i] + prm[_KI + i] * e * dt, -lim), lim)
-        fs[_GPREV + i] = gyro[i]
-    fs[_HAS_PREV] = 1.0
     f_des = np.empty(4)
     mix(thrust, torque[0], torque[1], torque[2], B, fmin, fmax, f_des, fs[_SAT : _SAT + 3])
     k = prm[_CURVE]

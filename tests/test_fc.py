@@ -9,7 +9,7 @@ import pytest
 from estimator import quaternion as quat
 from offboard.model import VehicleParams, allocation_matrix
 from sitl import FcConfig, FcMode, SimConfig, SimVehicle, hover_throttle
-from sitl.fc import mix
+from sitl.fc import _biquad, butterworth2, mix
 
 
 def fly(vehicle: SimVehicle, rates, u: float, duration: float, dt: float = 0.01, ff=None):
@@ -91,7 +91,46 @@ def test_angular_acceleration_feed_forward_reduces_ramp_lag():
             vehicle.advance(t)
             err.append(accel * t - vehicle.truth().omega[0])
         errors.append(np.mean(np.abs(err[50:])))
-    assert errors[1] < 0.2 * errors[0]
+    # What ff leaves is the gyro low-pass' group delay (sqrt(2) / omega_c = 5.6 ms at 40 Hz):
+    # the loop sees the rate that late, so the true rate runs ~0.22 rad/s ahead of the ramp.
+    delay = np.sqrt(2.0) / (2.0 * np.pi * config.fc.gyro_cutoff_hz)
+    assert errors[1] < 0.3 * errors[0]
+    assert errors[1] < 1.1 * accel * delay
+
+
+def test_gyro_low_pass_is_a_butterworth_of_the_configured_cutoff():
+    fs, fc = 1000.0, 40.0
+    c = butterworth2(fs, fc)
+    assert c[0] + c[1] + c[2] == pytest.approx(1.0 + c[3] + c[4])  # unit gain at DC
+    for f, gain in [(fc, 1.0 / np.sqrt(2.0)), (4.0, 1.0), (200.0, 0.04)]:
+        z = np.zeros(2)
+        t = np.arange(4000) / fs
+        y = np.array([_biquad(c, z, x) for x in np.sin(2.0 * np.pi * f * t)])
+        assert np.max(np.abs(y[2000:])) == pytest.approx(gain, rel=0.02 if gain > 0.1 else 0.3)
+    np.testing.assert_array_equal(butterworth2(fs, 0.0), [1.0, 0.0, 0.0, 0.0, 0.0])
+    with pytest.raises(ValueError):
+        FcConfig(gyro_cutoff_hz=600.0)
+
+
+def hover_jitter(fc: FcConfig) -> tuple[np.ndarray, np.ndarray, float]:
+    """True body-rate and specific-force std (3,) each, and altitude change, of 2 s of hover."""
+    config = SimConfig(fc=fc)
+    vehicle = SimVehicle(config, seed=1, position=(0.0, 0.0, 10.0))
+    states = fly(vehicle, np.zeros(3), hover_throttle(config), 2.0, dt=0.0025)[100:]
+    w = np.array([s.omega for s in states])
+    f = np.array([s.specific_force for s in states])
+    return w.std(axis=0), f.std(axis=0), states[-1].p[2] - 10.0
+
+
+def test_gyro_filters_keep_a_very_noisy_gyro_from_shaking_the_hover():
+    """1.58 rad/s per 1 kHz sample: the FC's side of the thesis' 1 rad/s per 400 Hz sample."""
+    noisy = dataclasses.replace(FcConfig(), gyro_noise=1.0 * np.sqrt(2.5))
+    w, f, dz = hover_jitter(noisy)
+    assert np.all(w < 0.6) and np.all(f < 0.2) and abs(dz) < 0.1
+    # Unfiltered, the P and D terms turn the noise into torque: the mixer saturates and
+    # the vehicle shakes and climbs.
+    w, f, dz = hover_jitter(dataclasses.replace(noisy, gyro_cutoff_hz=0.0, d_cutoff_hz=0.0))
+    assert np.max(w) > 1.0 and np.max(f) > 1.0 and dz > 1.0
 
 
 def test_offboard_loss_triggers_failsafe_after_timeout_and_never_resumes():
