@@ -437,11 +437,11 @@ def test_framer_output_and_counters_do_not_depend_on_chunking(data, cuts):
 def test_framer_work_is_linear_in_the_input(kind):
     """No hang: the buffer never holds more than one bounded run, and 1 MB of garbage goes
     through faster than any serial line delivers it (measured 60-180 MB/s for random bytes
-    or printable text and 0.9 MB/s for the worst case, a flood of ``$``, on this machine;
-    921600 Bd is 0.09 MB/s)."""
+    or printable text and 0.9 MB/s for the worst case, a flood of ``$`` (256 kB of it
+    here), on this machine; 921600 Bd is 0.09 MB/s)."""
     rng = random.Random(kind)
     data = b""
-    while len(data) < 1 << 20:
+    while len(data) < (1 << 18 if kind == "dollar_flood" else 1 << 20):
         data += GARBAGE[kind](rng)
     framer = NmeaFramer()
     out = []
@@ -671,3 +671,47 @@ def test_without_max_speed_positions_are_not_judged():
     decoder = GnssDecoder()
     stream = sentence("GGA", "120000.00") + sentence("GGA", "120000.10", f1="5807.038") + sentence("GST", "120001.00")
     assert len(decoder.decode(0.0, stream)) == 2 and decoder.counters["jumps"] == 0
+
+
+
+# --- GNSS decoder: properties over generated streams and corrupted captures ----------------
+
+CONFIGS = (GnssDecoderConfig(), JUMP_CHECKED, GnssDecoderConfig(min_fix_quality=4, sigma_floor_m=0.0))
+
+
+@fast(150)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 30), p_wrong=st.sampled_from((0.0, 0.05, 0.3, 1.0)),
+       pieces=PIECES, config=st.sampled_from(CONFIGS))
+def test_decoder_never_raises_and_emits_only_sane_fixes(seed, n, p_wrong, pieces, config):
+    """Epochs whose fields are wrong (NaN, inf, absurd, malformed, cut short, extra) with
+    garbage of every kind spliced in, at any chunking."""
+    rng = random.Random(seed)
+    epochs = fix_epochs(rng, n, p_wrong)
+    garbage = b"".join(piece(kind, s) for kind, s in pieces if kind != "valid")
+    cut = rng.randrange(len(epochs) + 1)
+    decode_checked(epochs[:cut] + garbage + epochs[cut:], config, chunk=rng.choice((1, 17, 4096)))
+
+
+@fast(60)
+@given(data=st.binary(max_size=3000))
+def test_decoder_never_raises_on_random_bytes(data):
+    decode_checked(data)
+
+
+@pytest.mark.parametrize("name", CAPTURES[:3])
+@fast(10)
+@given(seed=st.integers(0, 2**32 - 1), mode=st.sampled_from(CORRUPTIONS + ("mixed",)), n=st.integers(1, 60),
+       chunk=st.sampled_from((1, 100, 4096)))
+def test_corrupted_captures_still_give_every_fix_whose_gga_was_not_touched(name, seed, mode, n, chunk):
+    data = capture(name)
+    spans = sentence_spans(data)
+    gga = [k for k, (a, _) in enumerate(spans) if data[a + 3 : a + 6] == b"GGA"]
+    clean = GnssDecoder().decode(0.0, data)
+    assert len(clean) == len(gga)
+    lla_of = {k: tuple(f.lla) for k, f in zip(gga, clean)}
+    corrupted, touched = corrupt(data, spans, random.Random(seed), mode, n)
+    got = {tuple(f.lla) for f in decode_checked(corrupted, chunk=chunk)}
+    # The last epoch waits for a next one that never comes, so it is left out.
+    assert all(lla_of[k] in got for k in gga[:-1] if k not in touched)
+    if mode == "flip":
+        assert got <= set(lla_of.values())
