@@ -15,6 +15,13 @@ and the first failure into ``jobs + 1`` parts (a bisection for one job). The res
 assumes a pass/fail boundary, i.e. that the RMSE grows with the noise: with one seed each
 level scales the same noise draws, so it does up to the controller's own variability.
 
+One gyro, two streams: the FC's rate loop samples it at ``fc.rate_hz``, the companion's
+IMU stream carries its average over each ``1 / imu.rate_hz`` (PX4's HIGHRES_IMU is the
+delta angle over the interval divided by it, not a raw sample). The thesis put its noise on
+the data its estimator received, so a channel's σ is per IMU-stream sample; the FC's raw
+samples have the same white-noise density, i.e. √(fc.rate_hz / imu.rate_hz) times that σ
+per sample (1.58× at 1 kHz / 400 Hz), before the FC's own gyro low-pass.
+
 What the estimator is told: GNSS fixes carry their σ (the simulator's GST, which the
 default preset uses with a floor), FC attitude samples carry theirs (× the preset's
 inflation), so scenarios 1 and 2 retune those measurements by themselves. The IMU noise
@@ -75,7 +82,7 @@ def _channels(rate: float | None = None, attitude: float | None = None, position
     rows = [
         ("Position", "position_noise_m", ("gnss.noise",), "m", 1.0, position, 0.01),
         ("Acceleration", "accel_noise_mps2", ("imu.accel_noise",), "m/s²", 1.0, accel, 0.1),
-        # The FC's rate loop reads the same gyro as the IMU stream sent to the companion.
+        # The FC's rate loop reads the same gyro as the IMU stream (see key_scales).
         ("Angular rate", "gyro_noise_dps", ("imu.gyro_noise", "fc.gyro_noise"), "°/s", math.degrees(1.0), rate,
          math.radians(1.0)),
         ("Attitude", "attitude_noise_deg", ("attitude.noise",), "°", math.degrees(1.0), attitude, math.radians(0.5)),
@@ -93,6 +100,12 @@ SCENARIOS: dict[int, tuple[Channel, ...]] = {
 }
 THESIS_TRACKING_M = {1: 0.42, 2: 0.24, 3: 0.17}
 """The thesis' final tracking RMSE of each scenario."""
+
+
+def key_scales(settings: ExperimentSettings) -> dict[str, float]:
+    """σ per sample of a ``[sim]`` key over its channel's (the IMU stream's), where not 1:
+    the FC samples the gyro whose averages the stream carries (module docstring)."""
+    return {"fc.gyro_noise": math.sqrt(settings.sim.fc.rate_hz / settings.sim.imu.rate_hz)}
 
 
 def _sim_field(settings: ExperimentSettings, key: str) -> tuple[float, tuple[float, float]]:
@@ -113,6 +126,8 @@ class Plan:
     original: dict[str, float]
     cap: float
     """Largest λ every ramped key's configured range accepts."""
+    scale: dict[str, float]
+    """Per-key σ factor over the channel's σ (``key_scales``)."""
 
     def sigma(self, ch: Channel, level: float) -> float:
         if ch.thesis is None:
@@ -130,7 +145,7 @@ class Plan:
                 continue
             for key in ch.keys:
                 # The cap is computed in floating point; never step past the accepted range.
-                s = min(self.sigma(ch, level), _sim_field(settings, key)[1][1])
+                s = min(self.sigma(ch, level) * self.scale.get(key, 1.0), _sim_field(settings, key)[1][1])
                 out.append(f"{key}=[{s!r},{s!r},{s!r}]" if key == "gnss.noise" else f"{key}={s!r}")
         return tuple(out)
 
@@ -146,11 +161,13 @@ class Plan:
 def make_plan(scenario: int, settings: ExperimentSettings) -> Plan:
     channels = SCENARIOS[scenario]
     original = {ch.name: _sim_field(settings, ch.keys[0])[0] for ch in channels}
+    scale = key_scales(settings)
     cap = min(
-        math.log(_sim_field(settings, key)[1][1] / original[ch.name]) / math.log(ch.thesis / original[ch.name])
+        math.log(_sim_field(settings, key)[1][1] / (scale.get(key, 1.0) * original[ch.name]))
+        / math.log(ch.thesis / original[ch.name])
         for ch in channels if ch.ramped for key in ch.keys
     )
-    return Plan(scenario, channels, original, cap)
+    return Plan(scenario, channels, original, cap, scale)
 
 
 def passed(m: dict) -> bool:

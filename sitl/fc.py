@@ -97,7 +97,9 @@ class FcConfig:
     # PX4 IMU_GYRO_CUTOFF / IMU_DGYRO_CUTOFF defaults; 0 turns a filter off.
     gyro_cutoff_hz: float = field(default=40.0, metadata={"range": (0.0, 1000.0), "unit": "Hz"})
     d_cutoff_hz: float = field(default=30.0, metadata={"range": (0.0, 1000.0), "unit": "Hz"})
-    gyro_noise: float = field(default=np.radians(1.0), metadata={"range": (0.0, 1.0), "unit": "rad/s"})
+    # White noise per FC sample. The gyro is the one whose 400 Hz averages the companion
+    # gets at 1°/s (Table 8): the same density is 1°/s x sqrt(1000 / 400) per 1 kHz sample.
+    gyro_noise: float = field(default=np.radians(1.0) * np.sqrt(2.5), metadata={"range": (0.0, 5.0), "unit": "rad/s"})
     # COM_OF_LOSS_T: setpoint silence after which offboard is lost.
     offboard_loss_timeout: float = field(default=0.5, metadata={"range": (0.01, 60.0), "unit": "s"})
     # PX4 accepts offboard only after the setpoint stream has lived this long.

@@ -53,7 +53,9 @@ def test_overrides_stay_in_the_accepted_range(settings):
     plan = make_plan(1, settings)
     assert plan.cap == pytest.approx(1.0)
     items = dict(o.split("=") for o in plan.overrides(plan.cap, settings))
-    assert float(items["imu.gyro_noise"]) <= 1.0 and float(items["fc.gyro_noise"]) <= 1.0
+    assert float(items["imu.gyro_noise"]) <= 1.0
+    # The FC samples the same gyro 2.5x as often as the IMU stream averages it.
+    assert float(items["fc.gyro_noise"]) == pytest.approx(float(items["imu.gyro_noise"]) * math.sqrt(2.5))
     assert float(items["attitude.noise"]) == pytest.approx(math.radians(20.0))
     load_settings(sim_overrides=list(plan.overrides(plan.cap, settings)))
     assert make_plan(2, settings).overrides(1.0, settings) == ("gnss.noise=[0.5,0.5,0.5]",)
@@ -122,3 +124,4 @@ def test_a_refused_flight_is_a_failed_case_named_in_the_table():
     assert summary["max_level"] < 0.5 <= summary["first_fail_level"]
     assert summary["tracking_position_rmse_m_at_thesis_max"] is None and not summary["passed_at_thesis_max"]
     assert "not aligned" in sweep_table(summary, plan)
+
