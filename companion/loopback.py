@@ -261,7 +261,7 @@ def fly_loopback(trajectory_name: str, mode: int, run: LoopbackRun, *, seed: int
     result = score(traj, truth, status.get("trajectory_t0"), estimates)
     result.update({k: v for k, v in status.items() if k.startswith(("latency_ms", "mpc_solve_ms"))})
     result.update({"phase": status["phase"], "failsafe_reason": status["failsafe_reason"],
-                   "crashed": any(e.get("kind") == "crash" for e in vehicle_summary.get("events", [])),
+                   "crashed": any(e.get("event") == "crash" for e in vehicle_summary.get("events", [])),
                    "controller_fallbacks": sum(v for k, v in status["pilot"].items() if k != "ticks"),
                    "events": [e["kind"] for e in status["events"]], "wall_s": wall, "run_directory": str(run.directory)})
     result["completed"] = result["completed"] and status["phase"] == "done"

@@ -353,6 +353,8 @@ class Service:
             "phase": d.phase.value, "failsafe_reason": d.failsafe_reason, "trajectory": self.trajectory.name,
             "trajectory_t0": d.trajectory_t0, "counters": dict(self.counters), "pilot": dict(self.pilot.counters),
             "events": list(self.events), "recording": str(self.recording_path) if self.recording_path else None,
+            "links": {"fc": self.fc.health(), **{name: link.health() for name, link in self.serial.items()}},
+            "telemetry": self.telemetry.health(),
         }
         out.update(self.latency.summary("latency_ms"))
         out.update(self.solve.summary("mpc_solve_ms"))

@@ -9,7 +9,7 @@ from .fc_decoder import (
     PX4_MODES, CommandAck, FcClock, FcClockConfig, FcDecoder, FcDecoderConfig, FcLocalPosition, FcStatus, FcText,
     px4_custom_mode, px4_mode_name,
 )
-from .mag import MagDecoder, MagDecoderConfig, encode_mag_line
+from .mag import AXES, MagDecoder, MagDecoderConfig, encode_mag_line
 from .nmea import (
     NOMINAL_SIGMA_M, GnssDecoder, GnssDecoderConfig, NmeaFramer, encode_gnss_epoch, encode_sentence, nmea_checksum,
     sentence_type,
@@ -24,7 +24,7 @@ __all__ = [
     "FcLink", "FcLinkConfig", "MavlinkEndpoint", "parse_connection", "PX4_MODES", "CommandAck", "FcClock",
     "FcClockConfig", "FcDecoder", "FcDecoderConfig", "FcLocalPosition", "FcStatus", "FcText", "px4_custom_mode",
     "px4_mode_name",
-    "MagDecoder", "MagDecoderConfig", "encode_mag_line", "NOMINAL_SIGMA_M", "GnssDecoder", "GnssDecoderConfig",
+    "AXES", "MagDecoder", "MagDecoderConfig", "encode_mag_line", "NOMINAL_SIGMA_M", "GnssDecoder", "GnssDecoderConfig",
     "NmeaFramer", "encode_gnss_epoch", "encode_sentence", "nmea_checksum", "sentence_type",
     "SerialConfig", "SerialLink",
     "RATE_LIMITED_TOPICS", "TOPICS", "SessionConfig", "Telemetry", "TelemetryConfig", "encode", "open_session",

@@ -6,6 +6,8 @@ from .sensors import (
 from .scenarios import calibration_dance, heading_errors, thrust_identification_flight
 from .vehicle import SimConfig, SimVehicle, TruthState, hover_throttle, lockstep_speed
 from .world import GroundConfig, World
+from .virtual import DeviceFault, VirtualVehicle, VirtualVehicleConfig, add_vehicle_arguments, config_from_args, run_vehicle
+from .virtual_mavlink import MavlinkPortConfig, Px4AutoMode, Px4MainMode
 
 __all__ = [
     "FcConfig", "FcMode", "FlightController",
@@ -14,4 +16,6 @@ __all__ = [
     "calibration_dance", "heading_errors", "thrust_identification_flight",
     "SimConfig", "SimVehicle", "TruthState", "hover_throttle", "lockstep_speed",
     "GroundConfig", "World",
+    "DeviceFault", "VirtualVehicle", "VirtualVehicleConfig", "add_vehicle_arguments", "config_from_args",
+    "run_vehicle", "MavlinkPortConfig", "Px4AutoMode", "Px4MainMode",
 ]

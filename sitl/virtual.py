@@ -84,11 +84,13 @@ _TAKEOFF_TOLERANCE = 0.05  # m
 
 @dataclass(frozen=True)
 class DeviceFault:
-    """``device`` unplugged at ``at_s`` (simulated time since start) for ``duration_s``."""
+    """``device`` unplugged at ``at_s`` (simulated time since start, or since the first
+    arming with ``after_arm``: mid-flight, whenever the flight starts) for ``duration_s``."""
 
     device: str = field(default="gnss", metadata={"choices": DEVICES})
     at_s: float = field(default=0.0, metadata={"range": (0.0, 1e6), "unit": "s"})
     duration_s: float = field(default=1.0, metadata={"range": (0.0, 1e6), "unit": "s"})
+    after_arm: bool = False
 
 
 @dataclass(frozen=True)
@@ -198,10 +200,9 @@ class VirtualVehicle:
             # A port in use or a path taken: give back what was already opened.
             self._release()
             raise
-        self._faults: list[tuple[float, str, str]] = sorted(
-            [(f.at_s, "unplug", f.device) for f in config.faults]
-            + [(f.at_s + f.duration_s, "replug", f.device) for f in config.faults]
-        )
+        self._faults: list[tuple[float, str, str]] = []
+        self._schedule([f for f in config.faults if not f.after_arm], 0.0)
+        self._faults_after_arm = [f for f in config.faults if f.after_arm]
         self._params = self._parameters()
         # Messages sent from the current state on their own schedule, in this order;
         # ``_state_due``: when the next of them is due on any link.
@@ -571,9 +572,15 @@ class VirtualVehicle:
             return "sensors not ready"
         return None
 
+    def _schedule(self, faults: list[DeviceFault], t0: float) -> None:
+        self._faults = sorted(self._faults + [(t0 + f.at_s, "unplug", f.device) for f in faults]
+                              + [(t0 + f.at_s + f.duration_s, "replug", f.device) for f in faults])
+
     def _arm(self) -> None:
         sim = self.sim
         sim.fc.arm()
+        self._schedule(self._faults_after_arm, sim.t)
+        self._faults_after_arm = []
         self._armed_at = sim.t
         self._airborne = False
         self._landed_since = None
