@@ -15,6 +15,7 @@ the same port and survive split reads and line noise like GNSS sentences do.
 """
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -36,6 +37,10 @@ def encode_mag_line(field_sensor: np.ndarray, seq: int) -> bytes:
 AXES = ("x", "-x", "y", "-y", "z", "-z")
 """Accepted entries of ``MagDecoderConfig.axes``."""
 
+_SEQ = re.compile(r"[0-9]{1,5}")
+_VALUE = re.compile(r"-?[0-9]+\.[0-9]+")
+"""The line's number formats: ``seq`` digits, ``x, y, z`` fixed point with a decimal point."""
+
 
 @dataclass(frozen=True)
 class MagDecoderConfig:
@@ -44,12 +49,16 @@ class MagDecoderConfig:
     ``axes[i]`` names the sensor axis (with sign) that points along body axis i (forward,
     left, up): a chip mounted with x forward, y right, z down is ``("x", "-y", "-z")``.
     ``scale`` multiplies the sensor's unit into the unit the estimator is configured for.
-    ``latency_s``: line arrival minus the sample's time of validity.
+    ``latency_s``: line arrival minus the sample's time of validity. ``max_field``: the
+    largest |x|, |y|, |z| a line may carry, in sensor units (a chip's full scale: the
+    AK09916's 4900 µT is 4.9e6 nT); a larger value is corruption. With ``scale`` at most
+    1e12 the body field stays finite.
     """
 
     axes: tuple[str, str, str] = field(default=("x", "y", "z"), metadata={"choices": AXES})
     scale: float = field(default=1.0, metadata={"range": (1e-12, 1e12), "unit": "body unit per sensor unit"})
     latency_s: float = field(default=0.0, metadata={"range": (0.0, 1.0), "unit": "s"})
+    max_field: float = field(default=1e7, metadata={"range": (1e-9, 1e12), "unit": "sensor unit"})
 
     def __post_init__(self) -> None:
         if len(self.axes) != 3 or any(a not in AXES for a in self.axes):
@@ -70,9 +79,13 @@ class MagDecoder:
     """Magnetometer bytes → ``MagSample`` (``Decoder`` protocol).
 
     ``t`` = arrival − ``latency_s``; field in body FLU (``config.matrix`` applied). Counters
-    (plus the framer's): ``samples``, ``parse_errors`` (wrong field count, non-numeric or
-    non-finite values), ``ignored`` (other sentences on the port), ``lost_lines`` (gaps in
-    ``seq``).
+    (plus the framer's): ``samples``, ``parse_errors`` (wrong field count, or a field not
+    in the line's format — ``seq`` 0..65535 in digits, values fixed point with a decimal
+    point: so NaN, inf, exponents, signs and spaces are refused, and so is a line cut short
+    inside its last value by a bit flip that turned its ``.`` into ``*``, whose checksum
+    matches one time in 256), ``out_of_range`` (a value beyond ``max_field``), ``ignored``
+    (other sentences on the port), ``lost_lines`` (gaps in ``seq``). Every sentence the
+    framer passes is counted once: as a sample, a parse error, out of range or ignored.
     """
 
     def __init__(self, config: MagDecoderConfig | None = None) -> None:
@@ -80,7 +93,7 @@ class MagDecoder:
         self.framer = NmeaFramer()
         self._matrix = self.config.matrix
         self._last_seq: int | None = None
-        self._own = {"samples": 0, "parse_errors": 0, "ignored": 0, "lost_lines": 0}
+        self._own = {"samples": 0, "parse_errors": 0, "out_of_range": 0, "ignored": 0, "lost_lines": 0}
 
     @property
     def counters(self) -> dict[str, int]:
@@ -93,16 +106,14 @@ class MagDecoder:
                 self._own["ignored"] += 1
                 continue
             fields = line[1:-3].split(",")[1:]
-            try:
-                if len(fields) != 4:
-                    raise ValueError(line)
-                seq = int(fields[0])
-                value = np.array([float(v) for v in fields[1:]])
-            except ValueError:
+            if (len(fields) != 4 or not _SEQ.fullmatch(fields[0]) or int(fields[0]) >= SEQ_MODULO
+                    or not all(_VALUE.fullmatch(v) for v in fields[1:])):
                 self._own["parse_errors"] += 1
                 continue
-            if not np.all(np.isfinite(value)) or not 0 <= seq < SEQ_MODULO:
-                self._own["parse_errors"] += 1
+            seq = int(fields[0])
+            value = np.array([float(v) for v in fields[1:]])
+            if not np.all(np.abs(value) <= self.config.max_field):
+                self._own["out_of_range"] += 1
                 continue
             if self._last_seq is not None:
                 self._own["lost_lines"] += (seq - self._last_seq - 1) % SEQ_MODULO
