@@ -22,6 +22,8 @@ import pynmea2
 from estimator.geodesy import LocalFrame, geodetic_to_ecef
 from estimator.measurements import FixQuality, GnssFix
 
+from .fc_decoder import FcClock, FcClockConfig
+
 KNOTS_PER_MPS = 3600.0 / 1852.0
 """Speed conversion: 1 knot = 1852 m/h."""
 
@@ -257,7 +259,8 @@ class GnssDecoderConfig:
     """How NMEA from one receiver becomes ``GnssFix``es.
 
     ``latency_s``: arrival of the GGA minus the fix's time of validity (receiver
-    computation + output queue + serial transfer). ``origin_*``: a fixed local ENU origin
+    computation + output queue + serial transfer); with ``time_source = "utc"`` the
+    smallest such latency (see ``GnssDecoder``). ``origin_*``: a fixed local ENU origin
     (all three, degrees and ellipsoidal metres) or None for the first accepted fix.
     ``sigma_*_m``: (horizontal per axis, vertical) 1-σ of each solution type at HDOP 1,
     used as HDOP × nominal when an epoch has neither GST nor ``PUBX,00``.
@@ -288,6 +291,9 @@ class GnssDecoderConfig:
         default=NOMINAL_SIGMA_M[FixQuality.DEAD_RECKONING], metadata={"range": (0.0, 1000.0), "unit": "m"})
     max_sentence_length: int = field(default=1024, metadata={"range": (82, 65536), "unit": "characters"})
     max_speed_mps: float | None = field(default=None, metadata={"range": (1.0, MAX_SPEED_MPS), "unit": "m/s"})
+    time_source: str = field(default="utc", metadata={"choices": ("utc", "arrival")})
+    # GNSS epochs come at 1-20 Hz: a longer window than the FC's holds enough of them.
+    clock: FcClockConfig = field(default_factory=lambda: FcClockConfig(window_s=10.0))
 
     def __post_init__(self) -> None:
         origin = (self.origin_lat_deg, self.origin_lon_deg, self.origin_height_m)
@@ -372,7 +378,7 @@ class _Epoch:
 
     tod: float
     sentences: dict[str, pynmea2.NMEASentence] = field(default_factory=dict)
-    t: float | None = None
+    t: float | None = None  # arrival of the GGA
     emitted: bool = False
 
 
@@ -381,7 +387,16 @@ class GnssDecoder:
 
     Talker-agnostic (GP/GN/GL/GA/GB...). An epoch is the set of GGA, RMC, GST and
     ``PUBX,00`` with one UTC time, plus the VTG (which has no time) that arrives while the
-    epoch is open. ``t`` is the GGA's arrival minus ``latency_s``.
+    epoch is open.
+
+    Time of validity ``t``: the receiver stamps each epoch with its UTC time, which is
+    exact; its arrival here is late by a latency that varies (output queue, USB/serial, the
+    reader thread waiting for the interpreter while the control loop solves). So with
+    ``time_source = "utc"`` the UTC time is mapped onto the process clock by the lower
+    envelope of (arrival − UTC) over a window (``FcClock``: offset + the smallest latency
+    seen) and ``latency_s`` — that smallest latency — is subtracted: the jitter drops out.
+    Before the RMC gives a date, and with ``"arrival"``, ``t`` = the GGA's arrival −
+    ``latency_s``.
 
     When to emit: receivers send an epoch as a burst (u-blox: RMC, VTG, GGA, GSA, GSV, GLL,
     GST, ZDA; Trimble: GGA, RMC; the simulator: GGA, RMC, VTG, GST), so GST and RMC may
@@ -429,6 +444,7 @@ class GnssDecoder:
             "epochs_without_gga", "implausible_fixes", "jumps", "bad_fields",
         )}
         self._epoch: _Epoch | None = None
+        self.clock = FcClock(self.config.clock)
         self._expected: frozenset[str] | None = None
         self._seen: set[str] = set()
         self._date: _dt.date | None = None
@@ -482,7 +498,7 @@ class GnssDecoder:
             return
         epoch.sentences[kind] = msg
         if kind == "GGA":
-            epoch.t = t - self.config.latency_s
+            epoch.t = t
         if "GGA" in epoch.sentences and self._expected is not None and self._expected <= epoch.sentences.keys():
             self._emit(epoch, out)
 
@@ -550,8 +566,10 @@ class GnssDecoder:
         if self.frame is None:
             self.frame = LocalFrame(float(lla[0]), float(lla[1]), float(lla[2]))
         velocity, velocity_sigma = self._velocity(s)
+        utc = None if self._date is None else (self._date - _UNIX_EPOCH).days * 86400.0 + epoch.tod
+        t = epoch.t if utc is None or c.time_source == "arrival" else self.clock.update(epoch.t, utc)
         return GnssFix(
-            t=epoch.t,
+            t=t - c.latency_s,
             position=self.frame.to_enu(lla),
             sigma=np.maximum(self._sigma(s, quality), c.sigma_floor_m),
             fix_quality=quality,
@@ -559,7 +577,7 @@ class GnssDecoder:
             velocity_sigma=velocity_sigma,
             lla=lla,
             satellites=self._satellites(gga),
-            utc_time=None if self._date is None else (self._date - _UNIX_EPOCH).days * 86400.0 + epoch.tod,
+            utc_time=utc,
         )
 
     def _sigma(self, s: dict[str, pynmea2.NMEASentence], quality: FixQuality) -> np.ndarray:

@@ -104,6 +104,7 @@ def test_detection_and_dispatch(tmp_path, monkeypatch):
     assert detect_format(b"\x00\x01\x02 nothing") == "unknown"
     mcap = tmp_path / "run.mcap"
     mcap.write_bytes(MCAP_MAGIC + bytes(64))
+    monkeypatch.delitem(insp.INSPECTORS, "mcap")
     with pytest.raises(ValueError, match="no inspector for mcap"):
         inspect_path(mcap)
     monkeypatch.setitem(insp.INSPECTORS, "mcap", lambda p: {"format": "mcap", "chunks": 3})

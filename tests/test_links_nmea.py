@@ -265,7 +265,8 @@ def test_encoder_decoder_round_trip_is_sub_millimetre_and_exact():
     epochs = list(simulated_epochs(40, rng))
     origin = LocalFrame(0.7, 0.2, 100.0)
     decoder = GnssDecoder(GnssDecoderConfig(origin_lat_deg=math.degrees(0.7), origin_lon_deg=math.degrees(0.2),
-                                            origin_height_m=100.0, sigma_floor_m=0.0, latency_s=0.02))
+                                            origin_height_m=100.0, sigma_floor_m=0.0, latency_s=0.02,
+                                            time_source="arrival"))
     fixes = []
     for k, (utc, lla, q, sats, sigma, vel) in enumerate(epochs):
         talker = "GP" if k % 2 else "GN"
@@ -344,3 +345,25 @@ def test_parse_errors_are_counted():
 def test_partial_origin_is_rejected():
     with pytest.raises(ValueError, match="origin"):
         GnssDecoderConfig(origin_lat_deg=45.0)
+
+
+def test_utc_time_of_fix_removes_arrival_jitter():
+    """Epochs arrive 0.4 s after their UTC time plus a varying delay (queues, a reader thread
+    waiting for the interpreter): stamped by UTC they land on their true time to < 1 ms,
+    stamped by arrival they carry the jitter."""
+    rng = np.random.default_rng(3)
+    utc0 = dt.datetime(2024, 6, 1, 12, 0, 0, tzinfo=dt.timezone.utc).timestamp()
+    clock0 = 1000.0  # the process clock when UTC was utc0
+    lla = np.array([0.8, 0.15, 300.0])
+    decoders = {src: GnssDecoder(GnssDecoderConfig(latency_s=0.4, time_source=src)) for src in ("utc", "arrival")}
+    errors = {src: [] for src in decoders}
+    for k in range(100):
+        utc = utc0 + 0.2 * k
+        arrival = clock0 + 0.2 * k + 0.4 + rng.exponential(0.01)
+        data = encode_gnss_epoch(utc, lla, 4, 20, np.full(3, 0.01), np.zeros(2))
+        for src, dec in decoders.items():
+            for f in dec.decode(arrival, data):
+                errors[src].append(f.t - (clock0 + (f.utc_time - utc0)))
+    utc_err = np.abs(errors["utc"][10:])  # after the first seconds of the window
+    assert utc_err.max() < 1e-3
+    assert np.abs(errors["arrival"]).max() > 0.02
