@@ -29,7 +29,7 @@ class ConfigError(ValueError):
 def load_toml(path: str | Path) -> dict[str, Any]:
     """The table of a TOML file. A missing or unreadable file, text that is not UTF-8 or
     not TOML, and arrays or inline tables nested too deeply for the parser (it recurses)
-    are ``ConfigError``s naming the file."""
+    or more than 4300 digits in an integer are ``ConfigError``s naming the file."""
     path = Path(path)
     try:
         with path.open("rb") as f:
@@ -40,7 +40,7 @@ def load_toml(path: str | Path) -> dict[str, Any]:
         raise ConfigError(f"{path}: cannot be read: {e.strerror or e}") from None
     except UnicodeDecodeError as e:
         raise ConfigError(f"{path}: not UTF-8 text: {e}") from None
-    except tomllib.TOMLDecodeError as e:
+    except ValueError as e:  # TOMLDecodeError, or an integer beyond Python's 4300 digits
         raise ConfigError(f"{path}: not valid TOML: {e}") from None
     except RecursionError:
         raise ConfigError(f"{path}: not valid TOML: arrays or tables nested too deeply") from None
@@ -50,12 +50,22 @@ def _fail(source: str, key: str, msg: str) -> typing.NoReturn:
     raise ConfigError(f"{source}: key '{key}': {msg}")
 
 
+def _show(value: Any) -> str:
+    """``repr`` of a value for a message, cut to 60 characters (a huge string or integer
+    must not flood the log; an integer beyond 4300 digits has no repr at all)."""
+    try:
+        text = repr(value)
+    except ValueError:
+        return f"<integer of {value.bit_length()} bits>"
+    return text if len(text) <= 60 else f"{text[:50]}... ({len(text)} characters)"
+
+
 def _check_range(value: float, rng: tuple[float, float] | None, source: str, key: str) -> None:
     if rng is None:
         return
     lo, hi = rng
     if not (lo <= value <= hi) or (isinstance(value, float) and not np.isfinite(value)):
-        _fail(source, key, f"{value!r} is out of range, accepted [{lo}, {hi}]")
+        _fail(source, key, f"{_show(value)} is out of range, accepted [{lo}, {hi}]")
 
 
 def _convert(value: Any, tp: Any, meta: typing.Mapping, source: str, key: str) -> Any:
@@ -88,37 +98,61 @@ def _convert(value: Any, tp: Any, meta: typing.Mapping, source: str, key: str) -
         return tuple(_convert(v, e, meta, source, f"{key}[{i}]") for i, (v, e) in enumerate(zip(value, elems)))
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            _fail(source, key, f"expected a number, got {type(value).__name__} {value!r}")
-        _check_range(float(value), meta.get("range"), source, key)
-        return float(value)
+            _fail(source, key, f"expected a number, got {type(value).__name__} {_show(value)}")
+        try:
+            number = float(value)
+        except OverflowError:  # an integer beyond 1.8e308
+            _fail(source, key, f"{_show(value)} is out of range, accepted {meta.get('range', 'a float')}")
+        _check_range(number, meta.get("range"), source, key)
+        return number
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            _fail(source, key, f"expected an integer, got {type(value).__name__} {value!r}")
+            _fail(source, key, f"expected an integer, got {type(value).__name__} {_show(value)}")
         _check_range(value, meta.get("range"), source, key)
         return value
     if tp is bool:
         if not isinstance(value, bool):
-            _fail(source, key, f"expected true or false, got {value!r}")
+            _fail(source, key, f"expected true or false, got {_show(value)}")
         return value
     if tp is str:
         if not isinstance(value, str):
             _fail(source, key, f"expected a string, got {type(value).__name__}")
         choices = meta.get("choices")
         if choices is not None and value not in choices:
-            _fail(source, key, f"{value!r} is not one of {', '.join(map(str, choices))}")
+            _fail(source, key, f"{_show(value)} is not one of {', '.join(map(str, choices))}")
         return value
     if tp is np.ndarray:
-        arr = np.asarray(value, dtype=float)
-        if not np.all(np.isfinite(arr)):
-            _fail(source, key, "array has non-finite values")
-        return arr
+        return _number_array(value, source, key)
     if tp is Any:
         return value
     _fail(source, key, f"unsupported field type {tp!r}")
 
 
+def _number_array(value: Any, source: str, key: str) -> np.ndarray:
+    """A finite, rectangular float array from (nested) arrays of numbers."""
+    stack = [(value, key)]
+    while stack:  # not recursive: a table built in Python may nest deeper than TOML can
+        v, k = stack.pop()
+        if isinstance(v, (list, tuple)):
+            stack.extend((x, f"{k}[{i}]") for i, x in enumerate(v))
+        elif isinstance(v, bool) or not isinstance(v, (int, float)):
+            _fail(source, k, f"expected a number, got {type(v).__name__} {_show(v)}")
+    try:
+        arr = np.array(value, dtype=float)
+    except OverflowError:
+        _fail(source, key, "array has a value beyond 1.8e308")
+    except ValueError:
+        _fail(source, key, "expected a rectangular array of numbers")
+    if not np.all(np.isfinite(arr)):
+        _fail(source, key, "array has non-finite values")
+    return arr
+
+
 def build(cls: type[T], table: dict[str, Any], source: str = "<config>", prefix: str = "") -> T:
-    """Instance of dataclass ``cls`` from a TOML table; missing keys keep their defaults."""
+    """Instance of dataclass ``cls`` from a TOML table; missing keys keep their defaults.
+    An array field takes the shape of its default."""
+    if not isinstance(table, dict):
+        _fail(source, prefix or "<top>", f"expected a table, got {type(table).__name__}")
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     kwargs: dict[str, Any] = {}
@@ -127,6 +161,11 @@ def build(cls: type[T], table: dict[str, Any], source: str = "<config>", prefix:
         if key not in fields:
             _fail(source, dotted, f"unknown key; accepted keys here: {', '.join(sorted(fields))}")
         kwargs[key] = _convert(value, hints[key], fields[key].metadata, source, dotted)
+        factory = fields[key].default_factory
+        if hints[key] is np.ndarray and factory is not dataclasses.MISSING:
+            shape = np.shape(factory())
+            if kwargs[key].shape != shape:
+                _fail(source, dotted, f"expected an array of shape {shape}, got shape {kwargs[key].shape}")
     try:
         return cls(**kwargs)
     except (TypeError, ValueError) as e:
@@ -144,7 +183,7 @@ def parse_override(text: str) -> tuple[list[str], Any]:
         raise ConfigError(f"override {text!r}: empty key")
     try:
         value = tomllib.loads(f"v = {raw.strip()}")["v"]
-    except (tomllib.TOMLDecodeError, RecursionError):
+    except (ValueError, RecursionError):  # not a TOML value (see load_toml)
         value = raw.strip()
     return path, value
 
