@@ -141,6 +141,8 @@ class MpcController:
     """Implements ``offboard.control.Controller``.
 
     ``solve_ms``: wall time of every ``update`` (sampling, estimation, solve, fallback) in ms;
+    ``cpu_ms``: the CPU time of this thread in it (what the solve costs, without the time
+    other processes held the core: on a loaded machine the two differ in the tail);
     ``iterations``: SQP (or IPOPT) iterations per solve; ``failures``: updates that returned
     the fallback command (``ok=False``).
     """
@@ -164,6 +166,7 @@ class MpcController:
         self._build_solver()
         self._sampler: ReferenceSampler | None = None
         self.solve_ms: list[float] = []
+        self.cpu_ms: list[float] = []
         self.iterations: list[int] = []
         self.failures = 0
         self._forced_failures = 0
@@ -245,9 +248,31 @@ class MpcController:
 
         self._u_lo = np.array([self.thrust_bounds[0], *(-self.rate_bounds)])
         self._u_hi = np.array([self.thrust_bounds[1], *self.rate_bounds])
+        self._bind_buffers()
+
+    def _bind_buffers(self) -> None:
+        """The solver evaluated in place on numpy arrays this object owns (a casadi
+        FunctionBuffer): no conversion to and from casadi matrices on every tick, which
+        was a sixth of the solve. Inputs are written through the views below."""
+        N, solver = self.N, self._solver
+        self._args = {name: np.zeros(solver.nnz_in(i)) for i, name in enumerate(solver.name_in())}
+        self._res = {name: np.zeros(solver.nnz_out(i)) for i, name in enumerate(solver.name_out())}
+        self._buffer, self._evaluate = solver.buffer()
+        for i, name in enumerate(solver.name_in()):
+            self._buffer.set_arg(i, memoryview(self._args[name]))
+        for i, name in enumerate(solver.name_out()):
+            self._buffer.set_res(i, memoryview(self._res[name]))
         free = np.full(NX, np.inf)
-        self._lbw = np.concatenate([np.tile(np.concatenate([-free, self._u_lo]), N), -free])
-        self._ubw = np.concatenate([np.tile(np.concatenate([free, self._u_hi]), N), free])
+        # Bounds: the first node is fixed to the measured state (written per solve).
+        self._args["lbx"][:] = np.concatenate([np.tile(np.concatenate([-free, self._u_lo]), N), -free])
+        self._args["ubx"][:] = np.concatenate([np.tile(np.concatenate([free, self._u_hi]), N), free])
+        w0, p = self._args["x0"], self._args["p"]
+        self._w0_stages = w0[:-NX].reshape(N, NX + NU)
+        self._w0_last = w0[-NX:]
+        self._p_x = p[:(N + 1) * NX].reshape(N + 1, NX)
+        self._p_u = p[(N + 1) * NX:-ND].reshape(N, NU)
+        self._p_d = p[-ND:]
+        self._w_stages = self._res["x"][:-NX].reshape(N, NX + NU)
 
     # ------------------------------------------------------------------ protocol
     def reset(self) -> None:
@@ -270,7 +295,7 @@ class MpcController:
         """Command for time ``t``: the first interval's thrust and rates of the plan, the
         reference angular acceleration as feed-forward; the fallback with ``ok=False`` when
         the solver fails."""
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.thread_time()
         if self._sampler is None or self._sampler.trajectory is not trajectory:
             # Half-interval grid: even rows are the nodes, odd rows the interval midpoints.
             self._sampler = ReferenceSampler(trajectory, 2 * self.N, 0.5 * self.config.dt, self.params.rotor_drag)
@@ -288,6 +313,7 @@ class MpcController:
             u0 = self._fallback(t, state if finite else None, ref)
         self._last_thrust = float(u0[0])
         self.solve_ms.append(1e3 * (time.perf_counter() - start))
+        self.cpu_ms.append(1e3 * (time.thread_time() - cpu_start))
         return RateCommand(t=t, body_rates=u0[1:].copy(), thrust=float(u0[0]), angular_accel=ref.omega_dot[0].copy(), ok=ok)
 
     # ------------------------------------------------------------------ internals
@@ -313,49 +339,55 @@ class MpcController:
     def _solve(self, t: float, state: NavState, ref: Reference) -> np.ndarray | None:
         N = self.N
         x0 = self._x0(state, ref.q[0])
-        x_ref = np.hstack([ref.p, ref.v, ref.q])[::2]
-        # An interval's input reference is the reference at its midpoint, the best constant
-        # over the interval (to second order); the node value would lag by half an interval.
-        d = self.disturbance.parameter
+        # Parameters, written into the solver's input buffer: the reference at the nodes
+        # (even rows of the half-interval window) and an interval's input reference at its
+        # midpoint (odd rows), the best constant over the interval (to second order); the
+        # node value would lag by half an interval.
+        x_ref = self._p_x
+        x_ref[:, 0:3] = ref.p[::2]
+        x_ref[:, 3:6] = ref.v[::2]
+        x_ref[:, 6:10] = ref.q[::2]
+        d = self._p_d
+        d[:] = self.disturbance.parameter
+        u_ref = self._p_u
         # Thrust the vehicle needs is the reference's over the estimated thrust scale.
-        u_ref = np.hstack([ref.thrust[1::2, None] / d[3], ref.omega[1::2]])
-        params = np.concatenate([x_ref.ravel(), u_ref.ravel(), d])
+        u_ref[:, 0] = ref.thrust[1::2] / d[3]
+        u_ref[:, 1:] = ref.omega[1::2]
 
         shifted = self._shifted_plan(t)
         if shifted is None:
             # Cold start: the reference inputs rolled out from the state, a guess without
             # dynamics gaps however far the state is from the reference.
             u_guess = np.clip(u_ref, self._u_lo, self._u_hi)
-            rollout = self._rollout(x0, u_guess.T, d, self.config.dt)
-            x_guess = np.vstack([x0, np.asarray(rollout).T])
+            x_guess = np.vstack([x0, np.asarray(self._rollout(x0, u_guess.T, d, self.config.dt)).T])
         else:
             x_guess, u_guess = shifted
             # The plan and the state may sit in opposite quaternion hemispheres; the model
             # is linear in q, so the negated plan is the same plan.
             if x_guess[0, 6:] @ x0[6:] < 0.0:
                 x_guess[:, 6:] *= -1.0
-        x_guess[0] = x0
-        u_guess = np.clip(u_guess, self._u_lo, self._u_hi)
-        w0 = np.concatenate([np.hstack([x_guess[:N], u_guess]).ravel(), x_guess[N]])
-        lbw, ubw = self._lbw.copy(), self._ubw.copy()
-        lbw[:NX] = x0
-        ubw[:NX] = x0
+        stages = self._w0_stages
+        stages[:, :NX] = x_guess[:N]
+        stages[0, :NX] = x0
+        np.clip(u_guess, self._u_lo, self._u_hi, out=stages[:, NX:])
+        self._w0_last[:] = x_guess[N]
+        self._args["lbx"][:NX] = x0
+        self._args["ubx"][:NX] = x0
 
         try:
-            sol = self._solver(x0=w0, p=params, lbx=lbw, ubx=ubw, lbg=0.0, ubg=0.0)
+            self._evaluate()
         except RuntimeError:
             return None
-        stats = self._solver.stats()
+        stats = self._buffer.stats()
         self.iterations.append(int(stats.get("iter_count", -1)))
-        w = np.asarray(sol["x"]).ravel()
-        gap = float(np.max(np.abs(np.asarray(sol["g"])))) if N else 0.0
+        w = self._res["x"]
+        gap = float(np.max(np.abs(self._res["g"]))) if N else 0.0
         usable = stats.get("success", False) or stats.get("return_status") in ("Maximum_Iterations_Exceeded", "Maximum_Iterations")
         if not (usable and np.all(np.isfinite(w)) and gap <= self.config.max_gap):
             return None
-        stages = w[:-NX].reshape(N, NX + NU)
         self._plan_t = t
-        self._plan_x = np.vstack([stages[:, :NX], w[-NX:]])
-        self._plan_u = stages[:, NX:]
+        self._plan_x = np.vstack([self._w_stages[:, :NX], w[-NX:]])
+        self._plan_u = self._w_stages[:, NX:].copy()
         # The plan holds u0 over a whole interval, but it is applied only until the next
         # tick: apply its feedback part on top of the instantaneous feed-forward. On the
         # reference this is the reference input itself, not the interval's best constant,
@@ -405,7 +437,8 @@ def mpc_benchmark(
 
     Each controller flies ``trajectory`` (``companion bench``: race mode 3) on the MPC's own model for ``seconds`` (default: the whole lap) at the control
     rate, so every solve is warm-started as in flight. Returns ``mpc_solve_ms_{median,p99,
-    max}``, ``ipopt_solve_ms_{median,p99,max}`` (whole ``update`` calls, ms), the failure
+    max}``, ``ipopt_solve_ms_{median,p99,max}`` (whole ``update`` calls, ms, wall), the same
+    in CPU time of the solving thread as ``{mpc,ipopt}_cpu_solve_ms_*``, the failure
     counts ``mpc_failures``/``ipopt_failures`` and the model-loop tracking error
     ``{mpc,ipopt}_model_loop_position3d_rmse_m`` (a sanity check, not the flight result).
     """
@@ -415,6 +448,7 @@ def mpc_benchmark(
         controller = MpcController(params, cfg)
         errors = _model_loop(controller, trajectory, seconds, period)
         out.update(summarize_ms(controller.solve_ms, prefix))
+        out.update(summarize_ms(controller.cpu_ms, f"{prefix}_cpu"))
         out[f"{prefix}_failures"] = controller.failures
         out[f"{prefix}_model_loop_position3d_rmse_m"] = float(np.sqrt(np.mean(errors**2)))
     return out
