@@ -13,7 +13,7 @@ $(BIN)/companion: pyproject.toml
 install: $(BIN)/companion
 
 demo: install
-	$(BIN)/companion fly --trajectory race --mode 1 --controller mpc --state ekf --delay 0.4 --compare
+	$(BIN)/companion sitl --trajectory race --mode 1 --delay 0.4
 
 test: install
 	$(BIN)/python -m pytest
