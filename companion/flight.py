@@ -7,6 +7,8 @@
 (``Observation``): it returns the new phase, what to send (a trajectory to track, or
 nothing) and the FC commands to issue. It never touches a link, so every transition and
 every failsafe is unit-testable without threads or sockets.
+The in-flight rules are the pure function ``check_flight``; ``companion fly --fault`` runs
+the same function as its lockstep supervisor, so a fault flown there fails safe as the service would.
 
 Failsafes hand control back to the FC and never resume: once in FAILSAFE the service sends
 no setpoint again until it is restarted, and a service started while the vehicle is
@@ -228,32 +230,50 @@ class FlightDirector:
         return Decision(Phase.TAKEOFF, track=(self.flight, 0.0), event=d.event)
 
     def _check_flight(self, o: Observation) -> tuple[str, str] | None:
-        f, t = self.failsafe, o.t
-        if not o.fc_connected:
-            return "fc", "FC link lost"
-        if not (o.fc_armed and o.fc_offboard):
-            return "fc", "FC left offboard"
-        if o.last_imu_t is None or t - o.last_imu_t > f.imu_timeout_s:
-            return "land", "IMU stale"
-        s = o.state
-        if s is None or not (np.all(np.isfinite(s.p)) and np.all(np.isfinite(s.q))):
-            return "land", "no estimate"
-        if s.covariance is not None and math.sqrt(float(np.max(np.diag(s.covariance)[:3]))) > f.position_sigma_max_m:
-            return "land", "estimator diverged"
-        if o.last_gnss_t is None or t - o.last_gnss_t > f.gnss_timeout_s:
-            return "hold", "GNSS stale"
-        if fix_rank(o.gnss_fix) < FIX_RANK[f.min_flight_fix]:
-            self._degraded_since = t if self._degraded_since is None else self._degraded_since
-            if t - self._degraded_since >= f.degraded_fix_s:
-                return "hold", "RTK lost"
-        else:
-            self._degraded_since = None
-        if o.consecutive_fallbacks > f.fallback_ticks_max:
-            return "land", "controller on fallback too long"
-        if float(np.linalg.norm(s.p - self._reference_position(t))) > f.tracking_error_max_m:
-            return "land", "tracking error too large"
-        return None
+        failure, self._degraded_since = check_flight(o, self.failsafe, self._reference_position(o.t),
+                                                     self._degraded_since)
+        return failure
 
     def _reference_position(self, t: float) -> np.ndarray:
         return self.flight.sample(t - self._flight_t0).p[0]
 
+
+def check_flight(o: Observation, config: FailsafeConfig, reference_position: np.ndarray,
+                 degraded_since: float | None) -> tuple[tuple[str, str] | None, float | None]:
+    """The in-flight failsafe rules, first match wins: FC link lost or FC out of offboard →
+    ``fc``; IMU stale, no or non-finite estimate, position σ above ``position_sigma_max_m``
+    → ``land``; GNSS stale → ``hold``; fix rank below ``min_flight_fix`` for
+    ``degraded_fix_s`` → ``hold``; more than ``fallback_ticks_max`` consecutive fallback
+    ticks, estimate farther than ``tracking_error_max_m`` from ``reference_position`` (3,)
+    ENU → ``land``.
+
+    Pure: the degraded-fix timer is passed in and out. Returns ``(failure, degraded_since)``
+    with failure = (action, reason) or None; ``degraded_since`` is the tick time at which
+    the fix rank first fell below the minimum (None while it is good), returned unchanged
+    when a rule before the fix check fired.
+    """
+    t = o.t
+    if not o.fc_connected:
+        return ("fc", "FC link lost"), degraded_since
+    if not (o.fc_armed and o.fc_offboard):
+        return ("fc", "FC left offboard"), degraded_since
+    if o.last_imu_t is None or t - o.last_imu_t > config.imu_timeout_s:
+        return ("land", "IMU stale"), degraded_since
+    s = o.state
+    if s is None or not (np.all(np.isfinite(s.p)) and np.all(np.isfinite(s.q))):
+        return ("land", "no estimate"), degraded_since
+    if s.covariance is not None and math.sqrt(float(np.max(np.diag(s.covariance)[:3]))) > config.position_sigma_max_m:
+        return ("land", "estimator diverged"), degraded_since
+    if o.last_gnss_t is None or t - o.last_gnss_t > config.gnss_timeout_s:
+        return ("hold", "GNSS stale"), degraded_since
+    if fix_rank(o.gnss_fix) < FIX_RANK[config.min_flight_fix]:
+        degraded_since = t if degraded_since is None else degraded_since
+        if t - degraded_since >= config.degraded_fix_s:
+            return ("hold", "RTK lost"), degraded_since
+    else:
+        degraded_since = None
+    if o.consecutive_fallbacks > config.fallback_ticks_max:
+        return ("land", "controller on fallback too long"), degraded_since
+    if float(np.linalg.norm(s.p - reference_position)) > config.tracking_error_max_m:
+        return ("land", "tracking error too large"), degraded_since
+    return None, degraded_since
