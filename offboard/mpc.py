@@ -19,8 +19,9 @@ solved by HPIPM, which exploits the stage structure of the variables ordered
 by the elapsed time. A few full SQP iterations (not one, as in real-time iteration) keep the
 solution converged when the vehicle is at its thrust limit with a model error, where a single
 iteration has been seen to diverge; the thrust margin and the online disturbance / thrust
-scale estimate (``offboard.disturbance``) remove that model error in the first place.
-IPOPT on the same problem is kept as the measured baseline (``mpc_benchmark``).
+scale estimate (``offboard.disturbance``) remove that model error in the first place. A
+merit line search damps the steps a noisy estimate far from the plan would otherwise
+overshoot with. IPOPT on the same problem is kept as the measured baseline (``mpc_benchmark``).
 """
 from __future__ import annotations
 
@@ -62,6 +63,13 @@ class MpcConfig:
     # metres of error at the thrust limit with a 10 % mass error (tests/test_mpc.py); two
     # hold it; a third changed race-lap tracking by < 0.1 mm for +0.5 ms.
     max_iter: int = field(default=2, metadata={"range": (1, 100)})
+    # Backtracking steps of the merit line search per SQP iteration (0: full Gauss-Newton
+    # steps). Inactive on a nominal lap (every full step is accepted, tracking unchanged,
+    # +0.13 ms per solve for the merit evaluation); on a noisy estimate at the thrust limit
+    # full steps overshoot, the dynamics gap passes max_gap and the plan is rejected tick
+    # after tick: race 3 at the thesis' scenario-1 noise, seeds 0-3, 0.26 / 0.13 / 0.22 m /
+    # crash without, 0.14 / 0.13 / 0.15 / 0.15 m with it.
+    max_iter_ls: int = field(default=3, metadata={"range": (0, 20)})
     tol: float = field(default=1e-4, metadata={"range": (1e-12, 1.0)})
     w_position: tuple[float, float, float] = field(default=(200.0, 200.0, 500.0), metadata={"range": (0.0, 1e6)})
     w_velocity: tuple[float, float, float] = field(default=(10.0, 10.0, 10.0), metadata={"range": (0.0, 1e6)})
@@ -235,9 +243,7 @@ class MpcController:
                 "qpsol": qp,
                 "qpsol_options": qp_opts,
                 "max_iter": cfg.max_iter,
-                # Full Gauss-Newton steps: from a warm start the step is short and a merit
-                # line search only costs function evaluations.
-                "max_iter_ls": 0,
+                "max_iter_ls": cfg.max_iter_ls,
                 "tol_pr": cfg.tol,
                 "tol_du": cfg.tol,
                 "print_header": False,

@@ -11,7 +11,7 @@ import pytest
 from companion.experiments import load_settings
 from companion.report import to_json
 from companion.sweep import (
-    LADDER_RATIO, TRACKING_LIMIT_M, FlightSpec, Progress, make_plan, run_sweep, search, sweep_table,
+    LADDER_RATIO, TRACKING_LIMIT_M, FlightSpec, Progress, fly_case, make_plan, passed, run_sweep, search, sweep_table,
 )
 
 
@@ -125,3 +125,11 @@ def test_a_refused_flight_is_a_failed_case_named_in_the_table():
     assert summary["tracking_position_rmse_m_at_thesis_max"] is None and not summary["passed_at_thesis_max"]
     assert "not aligned" in sweep_table(summary, plan)
 
+
+@pytest.mark.slow
+def test_scenario_1_at_the_thesis_maximum_stays_below_the_limit(settings):
+    """Race 3 on the EKF with 0.4 s delay, 57.3 °/s gyro and 20° attitude noise (Table 27;
+    the thesis tracked 0.42 m there): the estimator aligns in the hover, the FC's filtered
+    rate loop keeps it calm, the MPC's line search rides out the noisy estimate."""
+    result = fly_case(FlightSpec(), make_plan(1, settings).overrides(1.0, settings))
+    assert result["error"] is None and passed(result)
