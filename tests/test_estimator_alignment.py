@@ -78,9 +78,9 @@ def test_heading_covariance_matches_its_error_and_shrinks_with_samples():
 
 
 @pytest.mark.parametrize("told", [True, False])
-def test_a_noisy_imu_rests_when_the_filter_is_told_its_noise(told):
-    # 20 deg/s gyro and 1 m/s² accel white noise per sample: thesis §5.6 levels.
-    gyro_sigma, accel_sigma = math.radians(20.0), 1.0
+# Per sample: 20 deg/s gyro and 1 m/s² accel, thesis §5.6 levels; 1 rad/s, scenario 1's maximum.
+@pytest.mark.parametrize("gyro_sigma,accel_sigma", [(math.radians(20.0), 1.0), (1.0, 0.1)])
+def test_a_noisy_imu_rests_when_the_filter_is_told_its_noise(told, gyro_sigma, accel_sigma):
     noise = NoiseParams(gyro_noise=gyro_sigma / math.sqrt(RATE), accel_noise=accel_sigma / math.sqrt(RATE)) if told else NOISE
     a = Aligner(AlignmentConfig(), noise, np.zeros(3), MagCalibration(), DECLINATION, require_mag=False)
     a.add_fix(GnssFix(0.0, np.zeros(3), np.full(3, 0.01), FixQuality.RTK_FIXED))
