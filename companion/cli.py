@@ -97,6 +97,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", action="append", default=[], type=Path, help="site TOML merged over config/companion.toml")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override, e.g. mission.start=auto")
     p.add_argument("--check-config", action="store_true", help="validate, print the effective configuration, exit")
+    p.add_argument("--clear-interrupted", action="store_true",
+                   help="after inspecting the vehicle: allow flying again after a flight that never ended, exit")
     p.add_argument("--record", type=Path, default=None, metavar="FILE.mcap", help="record here (default: [recording] path)")
     p.add_argument("--summary", type=Path, default=None, metavar="FILE.json", help="write the exit summary here")
     p.add_argument("--json", action="store_true", help="print the exit summary as JSON")
@@ -132,11 +134,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _run(args) -> int:
-    from .service import check_config, load_service_settings, run_service
+    from .service import check_config, clear_interrupted, load_service_settings, run_service
 
+    import logging
+
+    # stderr, which systemd hands to the journal; the journal adds the time.
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(name)s %(levelname)s %(message)s")
     settings, table = load_service_settings(args.config, args.set)
     if args.check_config:
         print(to_json(check_config(settings)))
+        return 0
+    if args.clear_interrupted:
+        marker = clear_interrupted(settings)
+        print(f"removed {marker}" if marker else "no interrupted flight recorded")
         return 0
     traj = experiments.load_trajectory(settings.mission.trajectory, settings.mission.mode)
     status = run_service(settings, table, traj, recording_path=args.record)

@@ -160,6 +160,10 @@ class FlightDirector:
         commands = {"hold": ("hold",), "land": ("land",), "fc": ()}[action]
         return Decision(Phase.FAILSAFE, commands=commands, event=("failsafe", {"reason": reason, "action": action}))
 
+    def refuse(self, t: float, reason: str) -> None:
+        """Never fly in this run (a condition found at start-up)."""
+        self._fail(t, "fc", reason)
+
     def _retry(self, t: float) -> bool:
         if t - self._last_command_t >= self.mission.command_retry_s:
             self._last_command_t = t

@@ -17,12 +17,15 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any, TextIO
+from pathlib import Path
+from typing import Any, Iterable, TextIO
 
 import zenoh
 
 from links.base import Clock
-from links.telemetry import SessionConfig, open_session
+from links.telemetry import SessionConfig, open_session, resolve_session_files
+
+from .config import ConfigError, load_toml, merge
 
 SUBSCRIBED_TOPICS = ("state", "health", "timing", "events")
 
@@ -48,6 +51,23 @@ class GroundConfig:
             zenoh.KeyExpr(self.pattern)
         except zenoh.ZError as e:
             raise ValueError(f"pattern {self.pattern!r} is not a Zenoh key expression: {e}") from None
+
+
+def ground_table(paths: Iterable[str | Path]) -> dict:
+    """The ``[ground]`` tables of ``paths`` merged in order, each file's
+    ``[ground.session]`` file paths resolved against that file's directory (relative paths
+    may not leave it, see ``links.telemetry.resolve_session_files``); build it with
+    ``build(GroundConfig, table, ...)``. TOML only: nothing in the files is executed."""
+    table: dict = {}
+    for path in map(Path, paths):
+        ground = load_toml(path).get("ground", {})
+        if isinstance(ground, dict) and isinstance(ground.get("session"), dict):
+            try:
+                ground = {**ground, "session": resolve_session_files(ground["session"], path.parent, "ground.session")}
+            except ValueError as e:
+                raise ConfigError(f"{path}: {e}") from None
+        table = merge(table, ground)
+    return table
 
 
 def discover(session: zenoh.Session, pattern: str = "agile/*", timeout_s: float = 1.0) -> list[str]:

@@ -184,88 +184,124 @@ def write_toml(path: Path, tables: dict[str, dict]) -> None:
     path.write_text("\n".join(lines))
 
 
-def fly_loopback(trajectory_name: str, mode: int, run: LoopbackRun, *, seed: int = 0, delay: float = 0.0,
-                 noise: list[str] = (), timeout: float | None = None, service_overrides: dict[str, dict] | None = None,
-                 vehicle_faults: list[dict] = ()) -> dict:
-    """Fly one loopback flight into ``run.directory``; the scored result (DESIGN.md keys,
-    plus the service's latency, events and counters)."""
-    from .experiments import load_settings, load_trajectory
+class Loopback:
+    """The two processes of one loopback flight in ``run.directory``: ``start_vehicle``,
+    ``start_service`` (again after a kill, to test a restart), ``stop``, ``result``."""
 
-    traj = load_trajectory(trajectory_name, mode)
-    start = traj.sample(0.0)
-    sim_gnss = load_settings().sim.gnss
-    virtual = load_virtual_config()
-    companion_port, gcs_port = free_udp_port(), free_udp_port()
-    zenoh_port = free_tcp_port()
-    vehicle_table = {
-        "start_position": [float(start.p[0, 0]), float(start.p[0, 1]), 0.0],
-        "start_yaw": float(start.yaw[0]),
-        "gnss_pty": str(run.directory / "gnss"), "mag_pty": str(run.directory / "mag"),
-        "truth_out": str(run.truth), "status_out": str(run.directory / "vehicle.json"), "seed": seed,
-    }
-    tables = {"virtual": vehicle_table,
-              "virtual.companion": {"local_port": free_udp_port(), "remote_port": companion_port},
-              "virtual.gcs": {"local_port": free_udp_port(), "remote_port": gcs_port}}
-    write_toml(run.vehicle_config, tables)
-    if vehicle_faults:
+    def __init__(self, trajectory_name: str, mode: int, run: LoopbackRun, *, seed: int = 0, delay: float = 0.0,
+                 noise: list[str] = (), service_overrides: dict[str, dict] | None = None,
+                 vehicle_faults: list[dict] = ()):
+        from .experiments import load_settings, load_trajectory
+
+        self.run, self.delay, self.noise = run, delay, list(noise)
+        self.trajectory = load_trajectory(trajectory_name, mode)
+        self.vehicle: subprocess.Popen | None = None
+        self.service: subprocess.Popen | None = None
+        self._logs: list = []
+        self.wall0 = time.monotonic()
+        start = self.trajectory.sample(0.0)
+        sim_gnss = load_settings().sim.gnss
+        virtual = load_virtual_config()
+        companion_port = free_udp_port()
+        vehicle_table = {
+            "start_position": [float(start.p[0, 0]), float(start.p[0, 1]), 0.0],
+            "start_yaw": float(start.yaw[0]),
+            "gnss_pty": str(run.directory / "gnss"), "mag_pty": str(run.directory / "mag"),
+            "truth_out": str(run.truth), "status_out": str(run.directory / "vehicle.json"), "seed": seed,
+        }
+        write_toml(run.vehicle_config, {
+            "virtual": vehicle_table,
+            "virtual.companion": {"local_port": free_udp_port(), "remote_port": companion_port},
+            "virtual.gcs": {"local_port": free_udp_port(), "remote_port": free_udp_port()},
+        })
         with run.vehicle_config.open("a") as f:
             for fault in vehicle_faults:
                 f.write("[[virtual.faults]]\n" + "".join(f"{k} = {_toml_value(v)}\n" for k, v in fault.items()))
-    service = {
-        "service": {"vehicle_id": "sitl"},
-        "mission": {"trajectory": trajectory_name, "mode": mode, "start": "auto"},
-        "links.fc": {"connection": f"udpin://127.0.0.1:{companion_port}"},
-        "links.gnss.port": {"url": str(run.directory / "gnss")},
-        "links.gnss.decoder": {"latency_s": delay, "origin_lat_deg": sim_gnss.origin_lat_deg,
-                               "origin_lon_deg": sim_gnss.origin_lon_deg, "origin_height_m": sim_gnss.origin_height},
-        "links.mag.port": {"url": str(run.directory / "mag")},
-        "links.mag.decoder": {"axes": list(virtual.mag_axes)},
-        "telemetry": {"vehicle_id": "sitl"},
-        "telemetry.session": {"listen": [f"tcp/127.0.0.1:{zenoh_port}"], "multicast_scouting": False},
-        "recording": {"path": str(run.directory)},
-    }
-    for name, table in (service_overrides or {}).items():
-        service[name] = {**service.get(name, {}), **table}
-    write_toml(run.service_config, service)
+        service = {
+            "service": {"vehicle_id": "sitl", "state_dir": str(run.directory)},
+            "mission": {"trajectory": trajectory_name, "mode": mode, "start": "auto"},
+            "links.fc": {"connection": f"udpin://127.0.0.1:{companion_port}"},
+            "links.gnss.port": {"url": str(run.directory / "gnss")},
+            "links.gnss.decoder": {"latency_s": delay, "origin_lat_deg": sim_gnss.origin_lat_deg,
+                                   "origin_lon_deg": sim_gnss.origin_lon_deg, "origin_height_m": sim_gnss.origin_height},
+            "links.mag.port": {"url": str(run.directory / "mag")},
+            "links.mag.decoder": {"axes": list(virtual.mag_axes)},
+            "telemetry": {"vehicle_id": "sitl"},
+            "telemetry.session": {"listen": [f"tcp/127.0.0.1:{free_tcp_port()}"], "multicast_scouting": False},
+            "recording": {"path": str(run.directory)},
+        }
+        for name, table in (service_overrides or {}).items():
+            service[name] = {**service.get(name, {}), **table}
+        write_toml(run.service_config, service)
 
-    py = [sys.executable, "-m", "companion.cli"]
-    vehicle_cmd = py + ["sitl", "--vehicle-only", "--vehicle-config", str(run.vehicle_config), "--delay", str(delay)]
-    vehicle_cmd += [x for item in noise for x in ("--noise", item)]
-    limit = timeout if timeout is not None else traj.duration + 120.0
-    wall0 = time.monotonic()
-    logs = {name: (run.directory / f"{name}.log").open("w") for name in ("vehicle", "service")}
-    vehicle = subprocess.Popen(vehicle_cmd, stdout=logs["vehicle"], stderr=subprocess.STDOUT)
-    service_proc = None
-    try:
-        _wait_for(run.directory / "vehicle.json", wall0 + 60.0, vehicle)
-        service_proc = subprocess.Popen(
-            py + ["run", "--config", str(run.service_config), "--record", str(run.recording), "--summary", str(run.summary)],
-            stdout=logs["service"], stderr=subprocess.STDOUT)
+    def _spawn(self, args: list[str], log_name: str) -> subprocess.Popen:
+        log = (self.run.directory / f"{log_name}.log").open("a")
+        self._logs.append(log)
+        return subprocess.Popen([sys.executable, "-m", "companion.cli", *args], stdout=log, stderr=subprocess.STDOUT)
+
+    def start_vehicle(self, timeout: float = 60.0) -> None:
+        """The virtual vehicle; returns once its ports and ptys exist."""
+        args = ["sitl", "--vehicle-only", "--vehicle-config", str(self.run.vehicle_config), "--delay", str(self.delay)]
+        self.vehicle = self._spawn(args + [x for item in self.noise for x in ("--noise", item)], "vehicle")
+        _wait_for(self.run.directory / "vehicle.json", time.monotonic() + timeout, self.vehicle)
+
+    def start_service(self, recording: Path | None = None, summary: Path | None = None) -> subprocess.Popen:
+        self.service = self._spawn(["run", "--config", str(self.run.service_config),
+                                    "--record", str(recording or self.run.recording),
+                                    "--summary", str(summary or self.run.summary)], "service")
+        return self.service
+
+    def wait_service(self, timeout: float) -> int | None:
+        """The service's exit code, or None after stopping it at ``timeout``."""
         try:
-            service_proc.wait(max(1.0, limit - (time.monotonic() - wall0)))
+            return self.service.wait(max(1.0, timeout))
         except subprocess.TimeoutExpired:
-            _stop(service_proc)
+            _stop(self.service)
+            return None
+
+    def stop(self) -> None:
+        for proc in (self.service, self.vehicle):
+            if proc is not None:
+                _stop(proc)
+        for log in self._logs:
+            log.close()
+        self._logs = []
+
+    def vehicle_summary(self) -> dict:
+        """What the vehicle wrote at its stop: counters, pacing, events (``event`` key)."""
+        return json.loads(self.run.truth.with_suffix(".json").read_text())
+
+    def result(self) -> dict:
+        """The scored flight (DESIGN.md keys, the service's latency, events and counters)."""
+        run = self.run
+        if not run.summary.exists():
+            raise RuntimeError(f"the service left no summary; see {run.directory / 'service.log'}")
+        status = json.loads(run.summary.read_text())
+        estimates = load_estimates(run.recording) if run.recording.exists() else []
+        result = score(self.trajectory, dict(np.load(run.truth)), status.get("trajectory_t0"), estimates)
+        result.update({k: v for k, v in status.items() if k.startswith(("latency_ms", "mpc_solve_ms"))})
+        result.update({
+            "phase": status["phase"], "failsafe_reason": status["failsafe_reason"],
+            "crashed": any(e.get("event") == "crash" for e in self.vehicle_summary().get("events", [])),
+            "controller_fallbacks": sum(v for k, v in status["pilot"].items() if k != "ticks"),
+            "events": [e["kind"] for e in status["events"]], "wall_s": time.monotonic() - self.wall0,
+            "run_directory": str(run.directory),
+        })
+        result["completed"] = result["completed"] and status["phase"] == "done"
+        return result
+
+
+def fly_loopback(trajectory_name: str, mode: int, run: LoopbackRun, *, timeout: float | None = None, **kwargs) -> dict:
+    """Fly one loopback flight into ``run.directory`` (``Loopback`` options) and score it."""
+    loop = Loopback(trajectory_name, mode, run, **kwargs)
+    limit = timeout if timeout is not None else loop.trajectory.duration + 120.0
+    try:
+        loop.start_vehicle()
+        loop.start_service()
+        loop.wait_service(limit - (time.monotonic() - loop.wall0))
     finally:
-        if service_proc is not None:
-            _stop(service_proc)
-        _stop(vehicle)
-        for f in logs.values():
-            f.close()
-    wall = time.monotonic() - wall0
-    if not run.summary.exists():
-        raise RuntimeError(f"the service left no summary; see {run.directory / 'service.log'}")
-    status = json.loads(run.summary.read_text())
-    truth = dict(np.load(run.truth))
-    vehicle_summary = json.loads(run.truth.with_suffix(".json").read_text())
-    estimates = load_estimates(run.recording) if run.recording.exists() else []
-    result = score(traj, truth, status.get("trajectory_t0"), estimates)
-    result.update({k: v for k, v in status.items() if k.startswith(("latency_ms", "mpc_solve_ms"))})
-    result.update({"phase": status["phase"], "failsafe_reason": status["failsafe_reason"],
-                   "crashed": any(e.get("event") == "crash" for e in vehicle_summary.get("events", [])),
-                   "controller_fallbacks": sum(v for k, v in status["pilot"].items() if k != "ticks"),
-                   "events": [e["kind"] for e in status["events"]], "wall_s": wall, "run_directory": str(run.directory)})
-    result["completed"] = result["completed"] and status["phase"] == "done"
-    return result
+        loop.stop()
+    return loop.result()
 
 
 def run_sitl_command(args) -> int:

@@ -15,6 +15,7 @@ latency reported); with no IMU the loop still ticks on a timer, so a silent FC i
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import math
 import os
@@ -46,6 +47,7 @@ from .systemd import Notifier
 log = logging.getLogger("companion")
 
 SERVICE_FILES = ("vehicle.toml", "estimator.toml", "controller.toml", "companion.toml")
+INTERRUPTED_MARKER = "flight-in-progress.json"
 
 
 @dataclass(frozen=True)
@@ -92,6 +94,10 @@ class ServiceConfig:
     exit_when_done: bool = True
     # Longest the loop waits for data before ticking on its timer.
     idle_tick_s: float = field(default=0.02, metadata={"range": (0.001, 1.0), "unit": "s"})
+    # Holds the in-flight marker: a flight that began and never ended (the process killed,
+    # the board reset) leaves it behind, and no flight starts again until an operator
+    # removes it (``companion run --clear-interrupted``).
+    state_dir: str = "/var/lib/agile-companion"
 
 
 @dataclass(frozen=True)
@@ -234,6 +240,11 @@ class Service:
         self._next_tick = -math.inf
         self._consecutive_fallbacks = 0
         self._last_command: PilotCommand | None = None
+        self.marker = Path(s.service.state_dir) / INTERRUPTED_MARKER
+        if self.marker.exists():
+            self.director.refuse(clock(), f"the flight recorded in {self.marker} never ended (service killed or "
+                                          "board reset mid-flight?); inspect the vehicle, then run "
+                                          "`companion run --clear-interrupted`")
 
     # -- link side (link threads) ------------------------------------------------------------
     def _sink(self, chunk: Chunk) -> None:
@@ -285,7 +296,8 @@ class Service:
     def _observe(self, t: float, state: NavState | None) -> Observation:
         st = self._fc_status
         return Observation(
-            t=t, fc_connected=self.fc.connected, fc_armed=bool(st and st.armed),
+            # Connected means its state is known: a heartbeat has been through the queue.
+            t=t, fc_connected=self.fc.connected and st is not None, fc_armed=bool(st and st.armed),
             fc_offboard=bool(st and st.mode == "OFFBOARD"), last_imu_t=self._last_imu_arrival,
             last_gnss_t=self._last_gnss_arrival, gnss_fix=self._last_fix, mag_seen=self._mag_seen, state=state,
             consecutive_fallbacks=self._consecutive_fallbacks,
@@ -318,6 +330,8 @@ class Service:
             getattr(self.fc, name)()
         if d.event is not None:
             self._event(t, *d.event)
+            if d.phase == Phase.ARMING:
+                self._mark_flight(t)
 
     def _send(self, t: float, cmd: PilotCommand, imu_arrival: float | None) -> None:
         self.fc.send_rates(cmd.body_rates, cmd.thrust_normalized)
@@ -390,6 +404,7 @@ class Service:
                 if now >= next_health:
                     next_health = now + 0.5
                     self.telemetry.publish("health", self.health())
+                    self.telemetry.publish("estimator", self.estimator.health())
                     self.telemetry.publish("timing", {**self.latency.summary("latency_ms"), **self.solve.summary("mpc_solve_ms")})
                 if self.settings.service.exit_when_done and self._finished():
                     break
@@ -397,17 +412,27 @@ class Service:
             self._shutdown()
         return self.status()
 
+    def _mark_flight(self, t: float) -> None:
+        """Leave the in-flight marker (see ``ServiceConfig.state_dir``)."""
+        try:
+            self.marker.parent.mkdir(parents=True, exist_ok=True)
+            self.marker.write_text(json.dumps({"pid": os.getpid(), "t": t, "trajectory": self.trajectory.name,
+                                               "recording": str(self.recording_path)}))
+        except OSError as e:
+            log.error("cannot write the in-flight marker %s: %s", self.marker, e)
+
     def _finished(self) -> bool:
-        d = self.director
-        armed = bool(self._fc_status and self._fc_status.armed)
-        return d.phase == Phase.DONE or (d.phase == Phase.FAILSAFE and not armed)
+        d, st = self.director, self._fc_status
+        return d.phase == Phase.DONE or (d.phase == Phase.FAILSAFE and st is not None and not st.armed)
 
     def _shutdown(self) -> None:
         self.notifier.stopping()
         if self.director.phase in FLYING_PHASES:
             # Stopped mid-flight (signal): hand the vehicle to the FC rather than let the
-            # offboard-loss timeout decide.
+            # offboard-loss timeout decide. The marker stays: the flight did not end.
             self.fc.hold()
+        elif self._finished() and self.director.flight is not None:
+            self.marker.unlink(missing_ok=True)
         self.fc.stop()
         for link in self.serial.values():
             link.stop()
@@ -416,6 +441,15 @@ class Service:
             self.recorder.close()
         self.telemetry.stop()
         self.notifier.close()
+
+
+def clear_interrupted(settings: ServiceSettings) -> Path | None:
+    """Remove the in-flight marker left by a flight that never ended; its path, if any."""
+    marker = Path(settings.service.state_dir) / INTERRUPTED_MARKER
+    if marker.exists():
+        marker.unlink()
+        return marker
+    return None
 
 
 def run_service(settings: ServiceSettings, effective: dict, trajectory, recording_path: Path | None = None) -> dict:
