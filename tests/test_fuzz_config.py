@@ -309,12 +309,13 @@ def _check_value(v, tp, meta, default, name: str) -> None:
             assert v in meta["choices"], (name, v)
 
 
-def load_outcome(path: Path) -> str:
-    """How ``load_settings`` took the extra file at ``path``: ``ok`` (a valid settings
+def load_outcome(path: Path, full: bool = True) -> str:
+    """How ``load_settings`` took the extra file at ``path`` (``full``; else only its own
+    step of it, ``build`` on the file's table, 20 times faster): ``ok`` (a valid settings
     object), ``error`` (a ConfigError naming the file and the key or table) or
     ``not_toml`` (a ConfigError naming the file); anything else fails."""
     try:
-        settings = load_settings([path])
+        settings = load_settings([path]) if full else build(ExperimentSettings, load_toml(path), str(path))
     except ConfigError as e:
         msg = str(e)
         assert msg.startswith(f"{path}: "), msg
@@ -422,14 +423,20 @@ def test_any_table_builds_a_valid_dataclass_or_an_error_naming_the_source(seed, 
     build_outcome(cls, python_table(random.Random(seed), cls))
 
 
-@fast(100)
-@given(text=st.text(max_size=200))
-def test_any_override_parses_or_is_a_config_error(text):
+def override_outcome(text: str) -> str:
+    """``parse_override`` of any text: a non-empty key path, or a ConfigError."""
     try:
         path, _ = parse_override(text)
     except ConfigError:
-        return
+        return "error"
     assert path and all(isinstance(k, str) and k for k in path)
+    return "ok"
+
+
+@fast(100)
+@given(text=st.text(max_size=200))
+def test_any_override_parses_or_is_a_config_error(text):
+    override_outcome(text)
 
 
 

@@ -10,13 +10,14 @@ cannot be a field (NaN, inf, exponents, huge, malformed, cut short) never become
 from __future__ import annotations
 
 import random
+from collections import Counter
 
 import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 from test_fuzz_nmea import (
-    CAPTURES, CORRUPTIONS, GARBAGE, PIECES, capture, check_accounting, chunked, corrupt, fast, piece,
+    CAPTURES, CORRUPTIONS, GARBAGE, PIECES, capture, check_accounting, chunked, corrupt, fast, in_order, piece,
     reference_sentences, sentence_spans,
 )
 
@@ -133,20 +134,25 @@ def test_a_line_cut_short_inside_its_last_value_is_refused():
 MAG_PIECES = st.lists(st.tuples(st.sampled_from(MAG_KINDS), st.integers(0, 2**32 - 1)), max_size=30)
 
 
-@fast(250)
-@given(pieces=MAG_PIECES, chunk_seed=st.integers(0, 2**32 - 1), max_chunk=st.sampled_from((1, 7, 64, 4096)),
-       config=st.sampled_from(CONFIGS), seq0=st.integers(0, SEQ_MODULO - 1))
-def test_every_valid_line_and_nothing_else_becomes_a_sample(pieces, chunk_seed, max_chunk, config, seq0):
+def mag_stats(decoder: MagDecoder) -> Counter:
+    c = decoder.counters
+    return Counter({k: c[k] for k in ("samples", "parse_errors", "out_of_range", "ignored", "lost_lines", "sentences",
+                                      "bad_checksum", "bad_address", "dropped_bytes", "rejected_bytes")})
+
+
+def stream_case(pieces: list[tuple[str, int]], chunk_seed: int, max_chunk: int, config: MagDecoderConfig,
+                seq0: int) -> Counter:
     """Valid lines between wrong lines, other NMEA traffic and garbage of every kind, at
-    any chunking: exactly the valid lines come out, in order, with the field they carry
-    (mapped to body axes), no sequence gap counted, every byte and sentence accounted."""
+    any chunking: exactly the valid lines within ``max_field`` come out, in order, with the
+    field they carry (mapped to body axes), no sequence gap counted, every byte and
+    sentence accounted for."""
     seq, stream, expected = seq0, b"", []
     for kind, seed in pieces:
         data, field = mag_piece(kind, seed, seq)
         stream += data
         if field is not None and np.max(np.abs(field)) <= config.max_field:
             expected.append(config.matrix @ field)
-            seq = (seq + 1) % SEQ_MODULO  # an out-of-range line is not a sample: its seq is reused
+            seq = (seq + 1) % SEQ_MODULO  # an out-of-range line is no sample: its seq is reused
     decoder = MagDecoder(config)
     samples = []
     for k, chunk in enumerate(chunked(stream, random.Random(chunk_seed), max(max_chunk, len(stream) // 2000))):
@@ -159,35 +165,34 @@ def test_every_valid_line_and_nothing_else_becomes_a_sample(pieces, chunk_seed, 
     assert decoder.counters["lost_lines"] == 0
     check_counted(decoder)
     check_accounting(stream, reference_sentences(stream), decoder.framer)
+    return mag_stats(decoder) + Counter(bytes=len(stream), expected=len(expected), recovered=len(samples))
 
 
-@fast(80)
-@given(data=st.binary(max_size=3000), config=st.sampled_from(CONFIGS))
-def test_random_bytes_never_raise_and_never_make_a_sample(data, config):
+def no_sample_case(data: bytes, config: MagDecoderConfig) -> Counter:
+    """Bytes with no valid line in them make no sample, and every sentence is counted."""
     decoder = MagDecoder(config)
     assert decoder.decode(0.0, data) == []
     check_counted(decoder)
+    return mag_stats(decoder) + Counter(bytes=len(data))
 
 
-@fast(150)
-@given(pieces=PIECES, config=st.sampled_from(CONFIGS), wrong=st.lists(st.integers(0, 2**32 - 1), max_size=20))
-def test_wrong_lines_in_any_garbage_never_make_a_sample(pieces, config, wrong):
-    stream = b"".join(piece(kind, s) for kind, s in pieces) + b"".join(wrong_mag_line(random.Random(s)) for s in wrong)
-    decoder = MagDecoder(config)
-    assert decoder.decode(0.0, stream) == []
-    check_counted(decoder)
+def wrong_lines(pieces: list[tuple[str, int]], wrong: list[int]) -> bytes:
+    """Garbage pieces (no valid NMEA among them) with wrong ``$PCMAG`` lines between."""
+    out = b""
+    for kind, s in pieces:
+        out += b"" if kind == "valid" else piece(kind, s)
+        if wrong:
+            out += wrong_mag_line(random.Random(wrong.pop()))
+    return out + b"".join(wrong_mag_line(random.Random(s)) for s in wrong)
 
 
-
-# --- real captures: another device's traffic, mag lines spliced in, random corruption -------
-
-@pytest.mark.parametrize("name", CAPTURES)
-@fast(10)
-@given(seed=st.integers(0, 2**32 - 1), mode=st.sampled_from(CORRUPTIONS + ("mixed",)), n=st.integers(0, 60))
-def test_mag_lines_among_corrupted_real_traffic_lose_only_the_lines_touched(name, seed, mode, n):
+def capture_case(name: str, seed: int, mode: str, n: int) -> Counter:
+    """A real capture with a valid mag line after every other sentence (two devices on one
+    port) and ``n`` corruptions: every mag line none landed in comes out, in order; with
+    single flips (or none) no other field does; uncorrupted, every other sentence is
+    ``ignored`` and no line is lost."""
     rng = random.Random(seed)
     data = capture(name)
-    # A mag line after every other sentence of the capture (both devices on one port).
     stream, lines, at = b"", [], 0
     for k, (_, b) in enumerate(sentence_spans(data)):
         if k % 2:
@@ -204,12 +209,41 @@ def test_mag_lines_among_corrupted_real_traffic_lose_only_the_lines_touched(name
         check_sample(sample, decoder.config)
     check_counted(decoder)
     got = [tuple(s.field) for s in samples]
-    mag_spans = {k for k, (a, _) in enumerate(spans) if stream[a : a + 6] == b"$PCMAG"}
-    untouched = [tuple(field) for (_, field), k in zip(lines, sorted(mag_spans)) if k not in touched]
-    it = iter(got)
-    assert all(field in it for field in untouched)  # in order, each once at least
+    mag_spans = sorted(k for k, (a, _) in enumerate(spans) if stream[a : a + 6] == b"$PCMAG")
+    untouched = [tuple(field) for (_, field), k in zip(lines, mag_spans) if k not in touched]
+    recovered = in_order(untouched, got)
+    assert recovered == len(untouched)
     if mode == "flip" or n == 0:
         assert set(got) <= {tuple(field) for _, field in lines}
     if n == 0:
         assert len(samples) == len(lines) and decoder.counters["lost_lines"] == 0
         assert decoder.counters["ignored"] == len(spans) - len(lines)
+    return mag_stats(decoder) + Counter(bytes=len(corrupted), expected=len(untouched), recovered=recovered)
+
+
+@fast(250)
+@given(pieces=MAG_PIECES, chunk_seed=st.integers(0, 2**32 - 1), max_chunk=st.sampled_from((1, 7, 64, 4096)),
+       config=st.sampled_from(CONFIGS), seq0=st.integers(0, SEQ_MODULO - 1))
+def test_every_valid_line_and_nothing_else_becomes_a_sample(pieces, chunk_seed, max_chunk, config, seq0):
+    stream_case(pieces, chunk_seed, max_chunk, config, seq0)
+
+
+@fast(80)
+@given(data=st.binary(max_size=3000), config=st.sampled_from(CONFIGS))
+def test_random_bytes_never_raise_and_never_make_a_sample(data, config):
+    no_sample_case(data, config)
+
+
+@fast(150)
+@given(pieces=PIECES, config=st.sampled_from(CONFIGS), wrong=st.lists(st.integers(0, 2**32 - 1), max_size=20))
+def test_wrong_lines_in_any_garbage_never_make_a_sample(pieces, config, wrong):
+    no_sample_case(wrong_lines(pieces, wrong), config)
+
+
+# --- real captures: another device's traffic, mag lines spliced in, random corruption -------
+
+@pytest.mark.parametrize("name", CAPTURES)
+@fast(10)
+@given(seed=st.integers(0, 2**32 - 1), mode=st.sampled_from(CORRUPTIONS + ("mixed",)), n=st.integers(0, 60))
+def test_mag_lines_among_corrupted_real_traffic_lose_only_the_lines_touched(name, seed, mode, n):
+    capture_case(name, seed, mode, n)

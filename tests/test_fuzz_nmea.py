@@ -21,6 +21,7 @@ digit) is changed, removed or has bytes inserted, or when its body is longer tha
 from __future__ import annotations
 
 import datetime as dt
+import functools
 import math
 import random
 import re
@@ -176,7 +177,8 @@ FIX_LAYOUT = {
 
 def fix_sentence(rng: random.Random, kind: str, time: str, p_wrong: float) -> bytes:
     """A checksum-valid fix-contributing sentence of ``kind`` at UTC ``time`` whose fields
-    are each wrong with probability ``p_wrong``; sometimes cut short or given extra fields."""
+    are each wrong with probability ``p_wrong``; if that is not 0, sometimes cut short or
+    given extra fields."""
     fields = []
     for f in FIX_LAYOUT[kind]:
         if f not in GOOD:
@@ -185,9 +187,9 @@ def fix_sentence(rng: random.Random, kind: str, time: str, p_wrong: float) -> by
             fields.append(rng.choice(WRONG[f]))
         else:
             fields.append(time if f == "time" else GOOD[f])
-    if rng.random() < 0.05:
+    if p_wrong and rng.random() < 0.05:
         fields = fields[: rng.randrange(len(fields))]
-    elif rng.random() < 0.05:
+    elif p_wrong and rng.random() < 0.05:
         fields += ["1"] * rng.randint(1, 5)
     talker = "" if kind == "PUBX" else rng.choice(("GN", "GP", "GL"))
     return encode_sentence(",".join([talker + kind, *fields]))
@@ -266,6 +268,7 @@ def expected_sentences(pieces: list[tuple[str, bytes]]) -> list[str]:
     return out
 
 
+@functools.lru_cache(maxsize=None)
 def capture(name: str) -> bytes:
     path = REAL / name
     if not path.exists():
@@ -405,9 +408,28 @@ def fast(max_examples: int) -> settings:
                     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 
 
-@fast(400)
-@given(pieces=PIECES, chunk_seed=st.integers(0, 2**32 - 1), max_chunk=st.sampled_from((1, 5, 64, 4096)))
-def test_framer_recovers_every_valid_sentence_whatever_surrounds_it(pieces, chunk_seed, max_chunk):
+def framer_stats(framer: NmeaFramer) -> Counter:
+    c = framer.counters
+    keys = ("sentences", "bad_checksum", "bad_address", "too_long", "unterminated", "dropped_bytes", "rejected_bytes")
+    return Counter({k: c[k] for k in keys}) + Counter(buffered=framer.buffered)
+
+
+def in_order(wanted: list, got: list) -> int:
+    """How many of ``wanted`` occur in ``got`` in the same order."""
+    n = i = 0
+    for w in wanted:
+        try:
+            i = got.index(w, i) + 1
+        except ValueError:
+            continue
+        n += 1
+    return n
+
+
+def framer_case(pieces: list[tuple[str, int]], chunk_seed: int, max_chunk: int) -> Counter:
+    """A generated stream through the framer at a random chunking: the output is the
+    reference's, and the valid pieces in order among what each stretch of garbage frames
+    to alone; the buffer stays bounded; every byte and ``$`` is accounted for."""
     parts = [(kind, piece(kind, seed)) for kind, seed in pieces]
     stream = b"".join(data for _, data in parts)
     framer = NmeaFramer()
@@ -418,19 +440,34 @@ def test_framer_recovers_every_valid_sentence_whatever_surrounds_it(pieces, chun
     assert out == expected_sentences(parts)
     assert out == reference_sentences(stream)
     check_accounting(stream, out, framer)
+    valid = [canonical(data) for kind, data in parts if kind == "valid"]
+    return framer_stats(framer) + Counter(bytes=len(stream), expected=len(valid), recovered=in_order(valid, out))
 
 
-@fast(300)
-@given(data=st.binary(max_size=4000), cuts=st.lists(st.integers(0, 4000), max_size=30))
-def test_framer_output_and_counters_do_not_depend_on_chunking(data, cuts):
+def random_bytes_case(data: bytes, chunk_seed: int, max_chunk: int) -> Counter:
+    """Arbitrary bytes: framed as the reference says, the same whole and cut anywhere,
+    every byte accounted for; the decoder raises nothing and emits only sane fixes."""
     whole = NmeaFramer()
     expected = whole.feed(data)
     split = NmeaFramer()
-    bounds = sorted({0, len(data), *(c for c in cuts if c < len(data))})
-    out = [s for a, b in zip(bounds, bounds[1:]) for s in split.feed(data[a:b])]
+    out = [s for chunk in chunked(data, random.Random(chunk_seed), max_chunk) for s in split.feed(chunk)]
     assert out == expected == reference_sentences(data)
     assert split.counters == whole.counters and split.buffered == whole.buffered
     check_accounting(data, out, split)
+    fixes, _ = decode_checked(data, GnssDecoderConfig(), max_chunk)
+    return framer_stats(split) + Counter(bytes=len(data), fixes=len(fixes))
+
+
+@fast(400)
+@given(pieces=PIECES, chunk_seed=st.integers(0, 2**32 - 1), max_chunk=st.sampled_from((1, 5, 64, 4096)))
+def test_framer_recovers_every_valid_sentence_whatever_surrounds_it(pieces, chunk_seed, max_chunk):
+    framer_case(pieces, chunk_seed, max_chunk)
+
+
+@fast(300)
+@given(data=st.binary(max_size=4000), chunk_seed=st.integers(0, 2**32 - 1), max_chunk=st.sampled_from((1, 7, 300)))
+def test_framer_and_decoder_take_any_bytes_at_any_chunking(data, chunk_seed, max_chunk):
+    random_bytes_case(data, chunk_seed, max_chunk)
 
 
 @pytest.mark.parametrize("kind", ["random_bytes", "random_printable", "dollar_flood", "huge_run", "ubx"])
@@ -457,10 +494,10 @@ def test_framer_work_is_linear_in_the_input(kind):
 
 # --- framer: real captures with random corruption ----------------------------------------
 
-@pytest.mark.parametrize("name", CAPTURES)
-@fast(15)
-@given(seed=st.integers(0, 2**32 - 1), mode=st.sampled_from(CORRUPTIONS + ("mixed",)), n=st.integers(1, 60))
-def test_corrupted_captures_lose_only_the_sentences_touched(name, seed, mode, n):
+def capture_case(name: str, seed: int, mode: str, n: int) -> Counter:
+    """A real capture with ``n`` corruptions of ``mode``: every sentence none landed in is
+    recovered (as often as it was sent), at least (sentences − touched) originals come out,
+    and with one flip per sentence nothing else passes but a ``flip_prefix``."""
     data = capture(name)
     spans = sentence_spans(data)
     originals = [data[a:b] for a, b in spans]
@@ -470,11 +507,22 @@ def test_corrupted_captures_lose_only_the_sentences_touched(name, seed, mode, n)
     check_accounting(corrupted, out, framer)
     recovered = Counter(s.encode() for s in out)
     untouched = Counter(originals[k] for k in range(len(spans)) if k not in touched)
-    assert not untouched - recovered  # every sentence no corruption landed in, as often as it was sent
+    assert not untouched - recovered
     assert sum(recovered[o] for o in set(originals)) >= len(spans) - len(touched)
-    if mode == "flip":  # one flip per sentence: nothing corrupted passes, bar flip_prefix
-        strays = [s for s in out if s.encode() not in set(originals)]
-        assert all(flip_prefix(s, set(originals)) for s in strays)
+    strays = [s for s in out if s.encode() not in set(originals)]
+    prefixes = sum(flip_prefix(s, set(originals)) for s in strays)
+    if mode == "flip":
+        assert prefixes == len(strays)
+    return framer_stats(framer) + Counter(
+        bytes=len(corrupted), expected=sum(untouched.values()), recovered=sum((untouched & recovered).values()),
+        strays=len(strays), flip_prefixes=prefixes, **{f"strays_{mode}": len(strays)})
+
+
+@pytest.mark.parametrize("name", CAPTURES)
+@fast(15)
+@given(seed=st.integers(0, 2**32 - 1), mode=st.sampled_from(CORRUPTIONS + ("mixed",)), n=st.integers(1, 60))
+def test_corrupted_captures_lose_only_the_sentences_touched(name, seed, mode, n):
+    capture_case(name, seed, mode, n)
 
 
 def test_the_flip_prefix_case_is_what_the_checksum_cannot_catch():
@@ -506,13 +554,21 @@ def check_fix(fix, config: GnssDecoderConfig) -> None:
     assert fix.utc_time is None or math.isfinite(fix.utc_time)
 
 
-def decode_checked(data: bytes, config: GnssDecoderConfig | None = None, chunk: int = 4096) -> list:
-    config = config or GnssDecoderConfig()
+def decode_checked(data: bytes, config: GnssDecoderConfig, chunk: int = 4096) -> tuple[list, GnssDecoder]:
+    """Fixes of ``data`` fed in ``chunk``-byte reads, each checked, and the decoder."""
     decoder = GnssDecoder(config)
     fixes = [f for i in range(0, len(data), chunk) for f in decoder.decode(0.01 * i, data[i : i + chunk])]
     for f in fixes:
         check_fix(f, config)
-    return fixes
+    return fixes, decoder
+
+
+DECODER_COUNTERS = ("fixes", "invalid_fixes", "below_min_quality", "parse_errors", "implausible_fixes", "jumps",
+                    "bad_fields", "late_sentences")
+
+
+def decoder_stats(decoder: GnssDecoder) -> Counter:
+    return Counter({k: decoder.counters[k] for k in DECODER_COUNTERS})
 
 
 def one_fix(*sentences: bytes, config: GnssDecoderConfig | None = None) -> tuple[list, dict[str, int]]:
@@ -679,23 +735,63 @@ def test_without_max_speed_positions_are_not_judged():
 CONFIGS = (GnssDecoderConfig(), JUMP_CHECKED, GnssDecoderConfig(min_fix_quality=4, sigma_floor_m=0.0))
 
 
-@fast(150)
-@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 30), p_wrong=st.sampled_from((0.0, 0.05, 0.3, 1.0)),
-       pieces=PIECES, config=st.sampled_from(CONFIGS))
-def test_decoder_never_raises_and_emits_only_sane_fixes(seed, n, p_wrong, pieces, config):
-    """Epochs whose fields are wrong (NaN, inf, absurd, malformed, cut short, extra) with
-    garbage of every kind spliced in, at any chunking."""
+def decoder_case(seed: int, n: int, p_wrong: float, pieces: list[tuple[str, int]], config: GnssDecoderConfig,
+                 chunk: int) -> Counter:
+    """``n`` epochs whose fields are wrong with probability ``p_wrong`` (NaN, inf, absurd,
+    malformed, cut short, extra fields), garbage pieces between sentences, ``chunk``-byte
+    reads: only sane fixes; with nothing wrong, a fix for every epoch but perhaps the last
+    (which waits for a next epoch when it lacks a sentence the previous one had)."""
     rng = random.Random(seed)
     epochs = fix_epochs(rng, n, p_wrong)
-    garbage = b"".join(piece(kind, s) for kind, s in pieces if kind != "valid")
-    cut = rng.randrange(len(epochs) + 1)
-    decode_checked(epochs[:cut] + garbage + epochs[cut:], config, chunk=rng.choice((1, 17, 4096)))
+    ends = [0] + [m.end() for m in re.finditer(rb"\r\n", epochs)]
+    stream, at = b"", 0
+    for kind, s in pieces:
+        if kind != "valid":
+            cut = rng.choice(ends[ends.index(at):])
+            stream += epochs[at:cut] + piece(kind, s)
+            at = cut
+    stream += epochs[at:]
+    fixes, decoder = decode_checked(stream, config, chunk)
+    stats = decoder_stats(decoder) + Counter(bytes=len(stream))
+    if p_wrong == 0.0:
+        assert len(fixes) >= n - 1
+        stats += Counter(expected=n - 1, recovered=min(len(fixes), n - 1))
+    return stats
 
 
-@fast(60)
-@given(data=st.binary(max_size=3000))
-def test_decoder_never_raises_on_random_bytes(data):
-    decode_checked(data)
+@functools.lru_cache(maxsize=None)
+def clean_fixes(name: str) -> tuple[tuple[tuple[int, int], ...], dict[int, tuple]]:
+    """Sentence spans of a clean capture and, per GGA (by sentence index), its fix's lla."""
+    data = capture(name)
+    spans = tuple(sentence_spans(data))
+    gga = [k for k, (a, _) in enumerate(spans) if data[a + 3 : a + 6] == b"GGA"]
+    clean = GnssDecoder().decode(0.0, data)
+    assert len(clean) == len(gga)
+    return spans, {k: tuple(f.lla) for k, f in zip(gga, clean)}
+
+
+def capture_decoder_case(name: str, seed: int, mode: str, n: int, chunk: int) -> Counter:
+    """A corrupted real capture through the decoder: only sane fixes, the fix of every
+    GGA no corruption landed in (but the last epoch's, which waits for a next epoch), and
+    with single flips no position that was not in the capture."""
+    data = capture(name)
+    spans, lla_of = clean_fixes(name)
+    corrupted, touched = corrupt(data, list(spans), random.Random(seed), mode, n)
+    fixes, decoder = decode_checked(corrupted, GnssDecoderConfig(), chunk)
+    got = {tuple(f.lla) for f in fixes}
+    wanted = [lla_of[k] for k in sorted(lla_of)[:-1] if k not in touched]
+    assert all(lla in got for lla in wanted)
+    if mode == "flip":
+        assert got <= set(lla_of.values())
+    return decoder_stats(decoder) + Counter(bytes=len(corrupted), expected=len(wanted),
+                                            recovered=sum(lla in got for lla in wanted))
+
+
+@fast(150)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 30), p_wrong=st.sampled_from((0.0, 0.05, 0.3, 1.0)),
+       pieces=PIECES, config=st.sampled_from(CONFIGS), chunk=st.sampled_from((1, 17, 4096)))
+def test_decoder_never_raises_and_emits_only_sane_fixes(seed, n, p_wrong, pieces, config, chunk):
+    decoder_case(seed, n, p_wrong, pieces, config, chunk)
 
 
 @pytest.mark.parametrize("name", CAPTURES[:3])
@@ -703,15 +799,4 @@ def test_decoder_never_raises_on_random_bytes(data):
 @given(seed=st.integers(0, 2**32 - 1), mode=st.sampled_from(CORRUPTIONS + ("mixed",)), n=st.integers(1, 60),
        chunk=st.sampled_from((1, 100, 4096)))
 def test_corrupted_captures_still_give_every_fix_whose_gga_was_not_touched(name, seed, mode, n, chunk):
-    data = capture(name)
-    spans = sentence_spans(data)
-    gga = [k for k, (a, _) in enumerate(spans) if data[a + 3 : a + 6] == b"GGA"]
-    clean = GnssDecoder().decode(0.0, data)
-    assert len(clean) == len(gga)
-    lla_of = {k: tuple(f.lla) for k, f in zip(gga, clean)}
-    corrupted, touched = corrupt(data, spans, random.Random(seed), mode, n)
-    got = {tuple(f.lla) for f in decode_checked(corrupted, chunk=chunk)}
-    # The last epoch waits for a next one that never comes, so it is left out.
-    assert all(lla_of[k] in got for k in gga[:-1] if k not in touched)
-    if mode == "flip":
-        assert got <= set(lla_of.values())
+    capture_decoder_case(name, seed, mode, n, chunk)
