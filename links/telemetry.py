@@ -20,6 +20,27 @@ rate-limits and appends to a bounded queue; a worker thread owns the Zenoh sessi
 and puts. A session that cannot open is a health state (retried), never an exception in the
 caller. The session part of the configuration (``SessionConfig``) is shared with the
 ground station (``companion.ground``), so both ends are configured by one code path.
+
+Security (eclipse-zenoh 1.10.2, each point run by tests/test_telemetry_security.py over
+loopback with certificates made at test time; ``config/telemetry.example.toml`` is the
+deployment it runs):
+
+- TLS (``tls/`` endpoints, ``protocols = ["tls"]``): a ground that does not trust the
+  vehicle's CA, trusts only public roots, connects with ``tcp/`` to the TLS port, or
+  verifies the name against a certificate for another address gets no session: no
+  presence, no sample, no reply to status/config (watched 1.5 s while the vehicle
+  publishes at 100 Hz; an accepted ground has its first state ~0.02 s after opening).
+- mTLS (``tls_mutual`` on the vehicle): refused without a client certificate, with one of
+  another CA (even with an allowed common name), or with one that is not presented (the
+  connecting side presents it only with its own ``tls_mutual``).
+- ACL by certificate common name (needs mTLS) and by user name (``auth_dictionary_file``
+  user/password, with or without client certificates): default deny; a principal allowed
+  presence, state and status sees those and gets no reply from ``config`` (the
+  queryable's declaration is not even sent to it); a CA-signed certificate whose name no
+  policy lists sees nothing; wrong, missing or unknown credentials get no session.
+- Nothing that could command the vehicle: no subscriber is declared (a probe's
+  publisher on ``**`` matches nothing of the vehicle) and only ``status``/``config``
+  answer queries, whatever their payload. There is no opt-in command path.
 """
 from __future__ import annotations
 
@@ -28,9 +49,11 @@ import dataclasses
 import enum
 import json
 import math
+import os
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
@@ -53,23 +76,52 @@ _EVENT_PRIORITY = zenoh.Priority.INTERACTIVE_LOW
 _QUERY_BACKLOG = 16
 
 
+FILE_FIELDS = ("tls_root_ca", "tls_certificate", "tls_private_key", "auth_password_file", "auth_dictionary_file")
+"""``SessionConfig`` fields that name files (resolved by ``resolve_session_files``)."""
+
 @dataclass(frozen=True)
 class SessionConfig:
     """How a process joins the Zenoh network (vehicle and ground station alike).
 
     Endpoints are Zenoh locators ``<proto>/<address>:<port>``, e.g. ``tcp/127.0.0.1:7447``
-    or ``tls/192.168.1.10:7447``. An empty ``listen`` keeps Zenoh's default listener (peer:
-    ``tcp/[::]:0``, router: ``tcp/[::]:7447``); list endpoints to restrict it (loopback only
-    in tests). TLS: ``tls_root_ca`` validates the other side; ``tls_certificate`` /
-    ``tls_private_key`` are this node's identity, presented when listening and, with
-    ``tls_mutual``, when connecting (mTLS). ``protocols`` whitelists transports (e.g.
-    ``["tls"]`` refuses plain TCP). ``access_control`` is Zenoh's own ACL table
-    (``enabled``, ``default_permission``, ``rules``, ``subjects``, ``policies``), passed
-    through unchanged and validated by Zenoh when the config is built.
+    or ``tls/192.168.1.10:7447``. ``listen`` absent (None) keeps Zenoh's default listener
+    (peer: ``tcp/[::]:0``, router: ``tcp/[::]:7447``, on every interface); an empty list
+    opens none (a ground station that only connects); otherwise exactly those endpoints.
+
+    TLS: ``tls_root_ca`` validates the other side; ``tls_certificate`` / ``tls_private_key``
+    are this node's identity, presented when listening and, with ``tls_mutual``, when
+    connecting. On a listener ``tls_mutual`` refuses every client without a certificate
+    signed by ``tls_root_ca`` (mTLS); on a connecting node it presents the certificate (a
+    connecting node only presents it with ``tls_mutual``). ``tls_verify_name``: the
+    certificate of a node connected to must name the address connected to (SAN).
+    ``protocols`` whitelists transports (``["tls"]`` refuses plain TCP, also for
+    ``listen``/``connect`` endpoints of this node).
+
+    Credentials (Zenoh's user/password authentication, a challenge with the password as key,
+    never sent in clear): ``auth_user`` with the password in ``auth_password_file`` (first
+    line) is presented when connecting; ``auth_dictionary_file`` (``user:password`` lines) makes
+    this node refuse every connecting node that does not present one of its entries. The
+    password is read at open, so it is in no configuration echo (the ``config`` query).
+    Secret files (``tls_private_key``, ``auth_password_file``, ``auth_dictionary_file``) are
+    refused at open when group or others may access them (``chmod 600``, as ssh does).
+
+    ``access_control`` is Zenoh's own ACL table (``enabled``, ``default_permission``,
+    ``rules``, ``subjects``, ``policies``), passed through unchanged and validated by Zenoh.
+    Subjects by ``cert_common_names`` need ``tls_mutual`` on the listener (no client
+    certificate, no common name) and ``usernames`` an ``auth_dictionary_file``. A declared
+    subscription or query is allowed only if its key expression is included in a rule's: a
+    ground subscribing ``agile/*/state`` needs a rule on ``agile/*/state`` (or ``agile/*/**``),
+    ``agile/alpha/**`` does not include it.
+
+    File paths are absolute or relative; a relative one may not contain ``..`` (a file from
+    an untrusted source must not reach out of its directory; the configuration loader
+    resolves relative paths against the configuration file's directory with
+    ``resolve_session_files``). Missing files are a failure to open (a health state), not
+    a configuration error: the configuration can be checked away from the vehicle.
     """
 
     mode: str = field(default="peer", metadata={"choices": MODES})
-    listen: tuple[str, ...] = ()
+    listen: tuple[str, ...] | None = None
     connect: tuple[str, ...] = ()
     multicast_scouting: bool = True
     lease_ms: int = field(default=10000, metadata={"range": (200, 600000), "unit": "ms"})
@@ -80,6 +132,9 @@ class SessionConfig:
     tls_mutual: bool = False
     tls_verify_name: bool = True
     protocols: tuple[str, ...] = ()
+    auth_user: str = ""
+    auth_password_file: str = ""
+    auth_dictionary_file: str = ""
     access_control: Any = None
 
     def __post_init__(self) -> None:
@@ -87,8 +142,14 @@ class SessionConfig:
             raise ValueError("tls_certificate and tls_private_key go together (set both or neither)")
         if self.tls_mutual and not (self.tls_certificate and self.tls_root_ca):
             raise ValueError("tls_mutual needs tls_certificate, tls_private_key and tls_root_ca")
-        if any(e.startswith("tls/") for e in self.listen) and not self.tls_certificate:
+        if any(e.startswith("tls/") for e in self.listen or ()) and not self.tls_certificate:
             raise ValueError("a tls/ listen endpoint needs tls_certificate and tls_private_key")
+        if bool(self.auth_user) != bool(self.auth_password_file):
+            raise ValueError("auth_user and auth_password_file go together (set both or neither)")
+        for name in FILE_FIELDS:
+            path = Path(getattr(self, name))
+            if not path.is_absolute() and ".." in path.parts:
+                raise ValueError(f"{name} {str(path)!r}: a relative path may not contain '..'")
         if self.access_control is not None and not isinstance(self.access_control, dict):
             raise ValueError("access_control must be a table (Zenoh's ACL: enabled, rules, subjects, policies)")
         try:
@@ -97,9 +158,33 @@ class SessionConfig:
             raise ValueError(f"not a valid Zenoh configuration: {e}") from None
 
 
-def zenoh_config_json5(session: SessionConfig) -> str:
+def resolve_session_files(table: dict, base_dir: str | Path, where: str = "session") -> dict:
+    """Copy of a session TOML table (``SessionConfig`` keys) with its file paths made
+    absolute: a relative path is taken from ``base_dir`` (the configuration file's
+    directory) and refused (``ValueError`` naming ``where.<key>``) if it contains ``..`` or
+    resolves, through symlinks, outside ``base_dir``. Absolute paths are kept: naming
+    ``/etc/...`` is the operator's decision. Values that are not strings are left for
+    the loader's type check."""
+    base = Path(base_dir).resolve()
+    out = dict(table)
+    for name in FILE_FIELDS:
+        value = table.get(name)
+        if not isinstance(value, str) or not value or Path(value).is_absolute():
+            continue
+        if ".." in Path(value).parts:
+            raise ValueError(f"key '{where}.{name}': {value!r}: a relative path may not contain '..'")
+        resolved = (base / value).resolve()
+        if not resolved.is_relative_to(base):
+            raise ValueError(f"key '{where}.{name}': {value!r} resolves to {resolved}, outside {base}")
+        out[name] = str(resolved)
+    return out
+
+
+def zenoh_config_json5(session: SessionConfig, password: str | None = None) -> str:
     """The Zenoh configuration (JSON5 text, here plain JSON) for ``session``; only the keys
-    this project sets, everything else keeps Zenoh's defaults."""
+    this project sets, everything else keeps Zenoh's defaults. ``password`` (what
+    ``open_session`` reads from ``auth_password_file``) completes the credentials; without
+    it they are left out (validation, display: no secret in the text)."""
     tls: dict[str, Any] = {}
     if session.tls_root_ca:
         tls["root_ca_certificate"] = session.tls_root_ca
@@ -116,23 +201,59 @@ def zenoh_config_json5(session: SessionConfig) -> str:
         link["tls"] = tls
     if session.protocols:
         link["protocols"] = list(session.protocols)
+    usrpwd: dict[str, Any] = {}
+    if session.auth_dictionary_file:
+        usrpwd["dictionary_file"] = session.auth_dictionary_file
+    if session.auth_user and password is not None:
+        usrpwd["user"] = session.auth_user
+        usrpwd["password"] = password
+    transport: dict[str, Any] = {"link": link}
+    if usrpwd:
+        transport["auth"] = {"usrpwd": usrpwd}
     cfg: dict[str, Any] = {
         "mode": session.mode,
         "connect": {"endpoints": list(session.connect)},
         "scouting": {"multicast": {"enabled": session.multicast_scouting}},
-        "transport": {"link": link},
+        "transport": transport,
     }
-    if session.listen:
+    if session.listen is not None:
         cfg["listen"] = {"endpoints": list(session.listen)}
     if session.access_control is not None:
         cfg["access_control"] = session.access_control
     return json.dumps(cfg, indent=2)
 
 
+def _read_secret(name: str, path: str) -> str:
+    """First line of a secret file that only its owner may access; ``zenoh.ZError`` otherwise."""
+    _check_private(name, path)
+    try:
+        with open(path, encoding="utf-8") as f:
+            secret = f.readline().strip()
+    except (OSError, UnicodeDecodeError) as e:
+        raise zenoh.ZError(f"{name} {path}: cannot read: {e}") from None
+    if not secret:
+        raise zenoh.ZError(f"{name} {path}: empty")
+    return secret
+
+
+def _check_private(name: str, path: str) -> None:
+    try:
+        mode = os.stat(path).st_mode
+    except OSError as e:
+        raise zenoh.ZError(f"{name} {path}: {e.strerror}") from None
+    if mode & 0o077:
+        raise zenoh.ZError(f"{name} {path}: group or others may access it (mode {mode & 0o777:o}); chmod 600")
+
+
 def open_session(session: SessionConfig) -> zenoh.Session:
-    """Open a Zenoh session; raises ``zenoh.ZError`` with Zenoh's reason when it cannot
-    (bad endpoint, port in use, missing TLS file, no router in client mode)."""
-    return zenoh.open(zenoh.Config.from_json5(zenoh_config_json5(session)))
+    """Open a Zenoh session; raises ``zenoh.ZError`` with the reason when it cannot (bad
+    endpoint, port in use, missing TLS file, a secret file others may read, no router in
+    client mode). The password file is read here, so it never sits in a configuration."""
+    for name in ("tls_private_key", "auth_dictionary_file"):  # secrets Zenoh reads itself
+        if getattr(session, name):
+            _check_private(name, getattr(session, name))
+    password = _read_secret("auth_password_file", session.auth_password_file) if session.auth_user else None
+    return zenoh.open(zenoh.Config.from_json5(zenoh_config_json5(session, password)))
 
 
 def _jsonable(obj: Any) -> Any:

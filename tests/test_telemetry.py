@@ -82,6 +82,16 @@ def test_session_config_to_zenoh_json5():
     assert json.loads(z.get_json("connect/endpoints")) == ["tls/10.0.0.1:7447"]
     assert json.loads(z.get_json("access_control/enabled")) is True
 
+    # listen: absent keeps Zenoh's default listener, empty opens none.
+    assert json.loads(zenoh_config_json5(SessionConfig(listen=())))["listen"] == {"endpoints": []}
+
+    # Credentials: the password only when given (open_session reads it from its file).
+    auth = SessionConfig(auth_user="ground", auth_password_file="/pw", auth_dictionary_file="/users.txt")
+    assert json.loads(zenoh_config_json5(auth))["transport"]["auth"] == {"usrpwd": {"dictionary_file": "/users.txt"}}
+    z = zenoh.Config.from_json5(zenoh_config_json5(auth, password="s3cret"))
+    assert json.loads(z.get_json("transport/auth/usrpwd")) == {
+        "user": "ground", "password": "s3cret", "dictionary_file": "/users.txt"}
+
 
 @pytest.mark.parametrize("kw, msg", [
     ({"tls_certificate": "/c.pem"}, "go together"),
@@ -89,6 +99,8 @@ def test_session_config_to_zenoh_json5():
     ({"listen": ("tls/127.0.0.1:7447",)}, "tls/ listen"),
     ({"connect": ("bogus",)}, "not a valid Zenoh configuration"),
     ({"access_control": {"nonsense": 1}}, "not a valid Zenoh configuration"),
+    ({"auth_user": "ground"}, "auth_user and auth_password_file"),
+    ({"auth_dictionary_file": "keys/../../users.txt"}, "may not contain"),
 ])
 def test_session_config_rejects(kw, msg):
     with pytest.raises(ValueError, match=msg):
