@@ -7,6 +7,11 @@ arrivals and departures); their ``state``, ``health``, ``timing`` and ``events``
 keeps the latest data per vehicle and renders rows without a terminal; ``run_ground`` is the
 refreshing table / JSON-lines loop. The ground only listens and queries ``status``/``config``:
 there is nothing on the wire it could command the vehicle with.
+
+A locked-down ground (``config/telemetry.example.toml``) connects only (``listen = []``:
+no listener anyone could feed it fake vehicles through), over ``tls`` with its client
+certificate (``tls_mutual``) or ``auth_user``/``auth_password_file``. ``ground_table``
+reads its TOML files with certificate paths resolved against each file's directory.
 """
 from __future__ import annotations
 
