@@ -84,7 +84,10 @@ class MagDecoder:
     point: so NaN, inf, exponents, signs and spaces are refused, and so is a line cut short
     inside its last value by a bit flip that turned its ``.`` into ``*``, whose checksum
     matches one time in 256), ``out_of_range`` (a value beyond ``max_field``), ``ignored``
-    (other sentences on the port), ``lost_lines`` (gaps in ``seq``). Every sentence the
+    (other sentences on the port), ``lost_lines`` (gaps in ``seq``), ``seq_jumps`` (``seq``
+    going back or ahead by half its range or more: the sensor restarted, or a line was
+    repeated or came late — not 65535 lost lines; counting goes on from the new ``seq``).
+    Every sentence the
     framer passes is counted once: as a sample, a parse error, out of range or ignored.
     """
 
@@ -93,7 +96,8 @@ class MagDecoder:
         self.framer = NmeaFramer()
         self._matrix = self.config.matrix
         self._last_seq: int | None = None
-        self._own = {"samples": 0, "parse_errors": 0, "out_of_range": 0, "ignored": 0, "lost_lines": 0}
+        self._own = {"samples": 0, "parse_errors": 0, "out_of_range": 0, "ignored": 0, "lost_lines": 0,
+                     "seq_jumps": 0}
 
     @property
     def counters(self) -> dict[str, int]:
@@ -116,7 +120,11 @@ class MagDecoder:
                 self._own["out_of_range"] += 1
                 continue
             if self._last_seq is not None:
-                self._own["lost_lines"] += (seq - self._last_seq - 1) % SEQ_MODULO
+                gap = (seq - self._last_seq - 1) % SEQ_MODULO
+                if gap < SEQ_MODULO // 2:
+                    self._own["lost_lines"] += gap
+                else:
+                    self._own["seq_jumps"] += 1
             self._last_seq = seq
             self._own["samples"] += 1
             out.append(MagSample(t - self.config.latency_s, self._matrix @ value))

@@ -129,6 +129,14 @@ def test_a_line_cut_short_inside_its_last_value_is_refused():
 
 
 
+def test_a_repeated_line_or_a_sensor_restart_is_a_seq_jump_not_65535_lost_lines():
+    decoder = MagDecoder()
+    seqs = (10, 11, 11, 12, 13, 0, 1, 3)  # 11 repeated, a restart at 0, 2 lost
+    samples = decoder.decode(0.0, b"".join(encode_mag_line(np.ones(3), k) for k in seqs))
+    assert len(samples) == len(seqs)
+    assert decoder.counters["seq_jumps"] == 2 and decoder.counters["lost_lines"] == 1
+
+
 # --- properties over generated streams ------------------------------------------------------
 
 MAG_PIECES = st.lists(st.tuples(st.sampled_from(MAG_KINDS), st.integers(0, 2**32 - 1)), max_size=30)
