@@ -175,12 +175,10 @@ def _replay(args) -> int:
 
 
 def _ground(args) -> int:
-    from .config import build, load_toml, merge
-    from .ground import GroundConfig, run_ground
+    from .config import build, merge
+    from .ground import GroundConfig, ground_table, run_ground
 
-    table: dict = {}
-    for f in args.config:
-        table = merge(table, load_toml(f).get("ground", {}))
+    table = ground_table(args.config)
     if args.connect:
         table = merge(table, {"session": {"connect": args.connect, "multicast_scouting": False}})
     if args.pattern:

@@ -32,14 +32,14 @@ import numpy as np
 from estimator import Estimator, EstimatorConfig, GnssFix, ImuSample, MagSample, NavState
 from links import (
     Chunk, FcLink, FcLinkConfig, FcStatus, GnssDecoder, GnssDecoderConfig, MagDecoder, MagDecoderConfig,
-    SerialConfig, SerialLink, Telemetry, TelemetryConfig,
+    SerialConfig, SerialLink, Telemetry, TelemetryConfig, resolve_session_files,
 )
 from offboard import (
     GeometricConfig, HoverTrajectory, MpcConfig, MpcController, Pilot, PilotCommand, PilotConfig, ThrustModel,
     VehicleParams,
 )
 
-from .config import CONFIG_DIR, apply_overrides, build, load_toml, merge, to_table
+from .config import CONFIG_DIR, ConfigError, apply_overrides, build, load_toml, merge, to_table
 from .flight import FLYING_PHASES, Decision, FailsafeConfig, FlightDirector, MissionConfig, Observation, Phase
 from .recording import ESTIMATOR_INPUTS, Recorder, RecorderConfig
 from .systemd import Notifier
@@ -125,6 +125,13 @@ def load_service_settings(extra: list[Path] = (), overrides: list[str] = ()) -> 
     table: dict = {}
     for path in [CONFIG_DIR / name for name in SERVICE_FILES] + [Path(p) for p in extra]:
         t = load_toml(path)
+        tel = t.get("telemetry")
+        if isinstance(tel, dict) and isinstance(tel.get("session"), dict):
+            # Certificate and key paths are relative to the file naming them, and may not leave it.
+            try:
+                tel["session"] = resolve_session_files(tel["session"], path.parent, "telemetry.session")
+            except ValueError as e:
+                raise ConfigError(f"{path}: {e}") from None
         build(ServiceSettings, t, str(path))
         table = merge(table, t)
     table = apply_overrides(table, overrides)

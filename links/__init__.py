@@ -16,7 +16,8 @@ from .nmea import (
 )
 from .serial import SerialConfig, SerialLink
 from .telemetry import (
-    RATE_LIMITED_TOPICS, TOPICS, SessionConfig, Telemetry, TelemetryConfig, encode, open_session, zenoh_config_json5,
+    FILE_FIELDS, RATE_LIMITED_TOPICS, TOPICS, SessionConfig, Telemetry, TelemetryConfig, encode, open_session,
+    resolve_session_files, zenoh_config_json5,
 )
 
 __all__ = [
@@ -27,6 +28,6 @@ __all__ = [
     "AXES", "MagDecoder", "MagDecoderConfig", "encode_mag_line", "NOMINAL_SIGMA_M", "GnssDecoder", "GnssDecoderConfig",
     "NmeaFramer", "encode_gnss_epoch", "encode_sentence", "nmea_checksum", "sentence_type",
     "SerialConfig", "SerialLink",
-    "RATE_LIMITED_TOPICS", "TOPICS", "SessionConfig", "Telemetry", "TelemetryConfig", "encode", "open_session",
+    "FILE_FIELDS", "resolve_session_files", "RATE_LIMITED_TOPICS", "TOPICS", "SessionConfig", "Telemetry", "TelemetryConfig", "encode", "open_session",
     "zenoh_config_json5",
 ]
