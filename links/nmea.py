@@ -221,10 +221,11 @@ class NmeaFramer:
                 self._drop(s, s + 1)
                 i = s + 1
                 continue
-            if j == len(buf) or (buf[j] == 0x2A and j + 3 > len(buf)):
+            digits = buf[j + 1 : j + 3]  # of the checksum, as far as they have arrived
+            if j == len(buf) or (buf[j] == 0x2A and len(digits) < 2 and all(d in _HEX for d in digits)):
                 i = s  # incomplete: wait for more bytes
                 break
-            if buf[j] != 0x2A or buf[j + 1] not in _HEX or buf[j + 2] not in _HEX:
+            if buf[j] != 0x2A or len(digits) < 2 or digits[0] not in _HEX or digits[1] not in _HEX:
                 c["unterminated"] += 1
                 self._drop(s, j)
                 i = j

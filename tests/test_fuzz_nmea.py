@@ -376,6 +376,15 @@ def test_every_byte_and_every_dollar_is_accounted_for():
     check_accounting(stream, out, framer)
 
 
+@pytest.mark.parametrize("tail", [b"*\r\n", b"*\n", b"*4\r", b"*G", b"*4$"])
+def test_a_checksum_cut_by_a_line_end_is_refused_at_once_not_held(tail):
+    stream = b"$GNGGA,1,2" + tail
+    framer = NmeaFramer()
+    assert [s for i in range(len(stream)) for s in framer.feed(stream[i : i + 1])] == []
+    assert framer.counters["unterminated"] == 1 and framer.buffered == (1 if tail.endswith(b"$") else 0)
+    check_accounting(stream, [], framer)
+
+
 def test_a_checksum_letter_in_lower_case_gives_back_the_sentence_as_sent():
     # A real F9P sentence; bit 5 of the last checksum letter flipped on the wire.
     sent = b"$GNVTG,,T,,M,0.025,N,0.045,K,A*3B"
