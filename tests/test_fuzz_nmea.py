@@ -108,7 +108,8 @@ GARBAGE = {
         rng.choice(("utf-8", "utf-16"))),
     "high_bytes": lambda rng: bytes(rng.choices(range(0x80, 0x100), k=rng.randint(1, 64))),
     "open_dollar": lambda rng: b"$" + _body_run(rng, rng.randint(0, 60)),
-    "open_checksum": lambda rng: b"$" + _body_run(rng, rng.randint(0, 60)) + b"*" + rng.choice((b"", b"4", b"G")),
+    "open_checksum": lambda rng: b"$" + _body_run(rng, rng.randint(0, 60)) + b"*" + rng.choice(
+        (b"", b"4", b"G", b"\r\n", b"4\n")),
     "near_max_run": lambda rng: b"$" + _body_run(rng, MAX_LENGTH + rng.randint(-3, 3)),
     "huge_line": lambda rng: _body_run(rng, rng.randint(2000, 20000)),
     "huge_run": lambda rng: b"$" + _body_run(rng, rng.randint(2000, 20000)) + b"*00",
