@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from estimator import FixQuality, NavState
-from offboard import ChainedTrajectory, TimeAllocation, Trajectory, climb_settle_fly, plan_min_snap
+from offboard import ChainedTrajectory, PositionTable, TimeAllocation, Trajectory, climb_settle_fly, plan_min_snap
 
 
 class Phase(enum.Enum):
@@ -230,6 +230,7 @@ class FlightDirector:
         self._flight_t0 = o.t
         # Exact, not the first tick after it: tracking is scored on this clock.
         self.trajectory_t0 = o.t + self.flight.start_of(2)
+        self._reference = PositionTable(self.flight)
         d = self._to(o.t, Phase.TAKEOFF, reason, takeoff_s=self.takeoff.duration)
         return Decision(Phase.TAKEOFF, track=(self.flight, 0.0), event=d.event)
 
@@ -239,7 +240,7 @@ class FlightDirector:
         return failure
 
     def _reference_position(self, t: float) -> np.ndarray:
-        return self.flight.sample(t - self._flight_t0).p[0]
+        return self._reference(t - self._flight_t0)
 
 
 def check_flight(o: Observation, config: FailsafeConfig, reference_position: np.ndarray,

@@ -1,8 +1,8 @@
 """Trajectories, reference sampling, the quadrotor model and controllers."""
 from .model import GRAVITY, VehicleParams, allocation_matrix, rotor_positions
-from .trajectory import FlatOutputs, Reference, Trajectory
+from .trajectory import FlatOutputs, PositionTable, Reference, Trajectory
 
-__all__ = ["GRAVITY", "VehicleParams", "allocation_matrix", "rotor_positions", "FlatOutputs", "Reference", "Trajectory"]
+__all__ = ["GRAVITY", "VehicleParams", "allocation_matrix", "rotor_positions", "FlatOutputs", "PositionTable", "Reference", "Trajectory"]
 from .disturbance import DisturbanceConfig, DisturbanceEstimator
 from .mpc import MpcConfig, MpcController, mpc_benchmark
 from .sampler import ReferenceSampler

@@ -88,3 +88,19 @@ class Trajectory(ABC):
         """Uniform sample times covering the whole trajectory, including its end."""
         n = int(np.floor(self.duration / dt + 1e-9)) + 1
         return np.arange(n) * dt
+
+
+class PositionTable:
+    """A trajectory's position (3,) at any time by linear interpolation in a table built
+    once (``resolution`` s; at 10 ms the chord error is a h²/8 ≈ 0.5 mm at 38 m/s²). For
+    monitors that need the reference every tick: sampling a trajectory through its
+    flatness map costs milliseconds per call."""
+
+    def __init__(self, trajectory: Trajectory, resolution: float = 0.01):
+        n = int(np.ceil(trajectory.duration / resolution)) + 1
+        self.t = np.linspace(0.0, trajectory.duration, n)
+        self.p = trajectory.flat(self.t).p
+
+    def __call__(self, t: float) -> np.ndarray:
+        """Position at ``t`` (held at the ends), world ENU."""
+        return np.array([np.interp(t, self.t, self.p[:, j]) for j in range(3)])
