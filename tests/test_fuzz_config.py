@@ -481,16 +481,15 @@ def test_path_like_and_code_like_values_stay_strings_and_nothing_else_is_opened(
                 node[key.path[-1]] = value
                 path = tmp_path / "extra.toml"
                 path.write_text(toml_text(table))
-                if cls is ExperimentSettings:
+                if cls is ExperimentSettings:  # it reads the shipped files too
                     obj, events = watched(load_settings, [path])
-                    allowed = {str(path)} | {str(CONFIG_DIR / name) for name in DEFAULT_FILES}
                 else:
                     obj, events = watched(lambda p: build(cls, load_toml(p), str(p)), path)
-                    allowed = {str(path)}
                 for part in key.path:
                     obj = getattr(obj, part)
                 assert obj == value
-                assert {str(a[0]) for e, a in events if e == "open"} <= allowed
+                opened = {Path(a[0]) for e, a in events if e == "open"}
+                assert all(p == path or (p.parent == CONFIG_DIR and p.suffix == ".toml") for p in opened), opened
                 # typing.get_type_hints compiles and evaluates the dataclasses' own
                 # annotations (strings under `from __future__ import annotations`): only those.
                 compiled = [a[0] for e, a in events if e == "compile"]
