@@ -1,11 +1,33 @@
 """MAVLink bytes from a PX4 flight controller → typed measurements (``Decoder`` protocol).
 
 Framing is done here, decoding and CRC checking by ``pymavlink.dialects.v20.common.MAVLink``
-(MAVLink 1 and 2 frames, signed frames accepted without checking the signature). Unlike
-pymavlink's own robust parser, a candidate frame that fails its CRC is skipped by one
-byte, not by its claimed length, so a stray 0xFD/0xFE in line noise cannot swallow the
-valid frames behind it. The decisions depend only on the byte stream, never on how it was
-split into chunks, so decoding is chunking-invariant and replay is exact.
+(MAVLink 1 and 2 frames). Unlike pymavlink's own robust parser, a candidate frame that
+fails a check is skipped by one byte, not by its claimed length, so a stray 0xFD/0xFE in
+line noise cannot swallow the valid frames behind it. The decisions depend only on the
+byte stream, never on how it was split into chunks, so decoding is chunking-invariant and
+replay is exact.
+
+What a frame is: a magic byte, a header with no incompatibility flag other than "signed",
+an id of the common dialect, a payload length that id allows — MAVLink 2 trims trailing
+zero bytes (down to one byte, the first is never trimmed) and pymavlink zero-fills them
+back; MAVLink 1 carries at least the base fields (the C library sends exactly those,
+pymavlink also the extensions) — and a matching CRC (with the id's CRC_EXTRA). With a
+signing key (:class:`SigningVerifier`) it must also be signed, correctly, with a timestamp
+newer than the last one of its stream. Frames of ids the dialect does not define cannot
+be checked (no CRC_EXTRA) and are counted as ``unknown_id`` when another magic byte follows.
+
+Loss condition: only an accepted frame makes the scan jump, over the bytes it was checked
+by — its length, or without a key up to its CRC, since an unverified signature could be
+anything (a signed frame cut in its signature would otherwise take the next frame's
+first 13 bytes for one); a rejected or unknown frame is scanned through byte by byte. So
+garbage hides a valid frame exactly when garbage and the start of that frame together
+form an acceptable frame: a known id, a length it allows, a matching CRC (2⁻¹⁶ for random
+bytes) and, with a key, a valid signature (2⁻⁴⁸). Garbage can delay frames, never more:
+a candidate waits until all its claimed bytes are in (at most 280 bytes of stream).
+
+Values that parse but cannot be (non-finite, beyond ``max_gyro_radps`` /
+``max_accel_mps2``, a quaternion off unit norm) are counted (``invalid_values``) and never
+emitted, so the estimator never sees them.
 
 Frames: the FC speaks NED/FRD, measurements come out ENU/FLU (links/frames.py). Time:
 FC timestamps (``time_usec``, ``time_boot_ms``; PX4 stamps both with its boot clock) are
@@ -14,6 +36,12 @@ time.
 """
 from __future__ import annotations
 
+import hashlib
+import hmac
+import inspect
+import os
+import stat
+import struct
 from collections import deque
 from dataclasses import dataclass, field
 
@@ -101,6 +129,130 @@ class FcText:
     text: str
 
 
+# --- MAVLink 2 signing -------------------------------------------------------------------
+
+SIGNING_EPOCH_UNIX_S = 1_420_070_400
+"""2015-01-01 00:00:00 UTC: signing timestamps count 10 µs units from here."""
+SIGNING_KEY_BYTES = 32
+PX4_UNSIGNED_ALLOWED = frozenset({mavlink.MAVLINK_MSG_ID_RADIO_STATUS, mavlink.MAVLINK_MSG_ID_ADSB_VEHICLE,
+                                  mavlink.MAVLINK_MSG_ID_COLLISION})
+"""Ids PX4 accepts unsigned while it enforces signing (mavlink_sign_control.cpp)."""
+_NEW_STREAM_LAG = 6_000_000  # 1 min in 10 µs: how far a new stream may lag the local timestamp
+_MAX_KEY_FILE = 256
+
+
+class SigningKeyError(ValueError):
+    """A signing key file that cannot be used; the message names the file, never the key."""
+
+
+def load_signing_key(path: str | os.PathLike) -> bytes:
+    """The 32-byte MAVLink 2 signing key in ``path``: either exactly 32 raw bytes, or 64
+    hex digits (upper or lower case; whitespace around and between byte pairs allowed,
+    e.g. the output of ``openssl rand -hex 32``). Raises :class:`SigningKeyError` when the
+    file is missing, is not a regular file, can be read or written by group or others
+    (``mode & 0o077``: ``chmod 600`` it), or holds neither form. Messages never quote
+    the file's contents."""
+    try:
+        # O_NONBLOCK: a FIFO put in the key's place must not hang the start-up.
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOCTTY", 0))
+    except OSError as e:
+        raise SigningKeyError(f"MAVLink signing key {path}: cannot be opened: {e.strerror or e}") from None
+    try:
+        st = os.fstat(fd)  # of what was opened: no race with a swap after a check by path
+        if not stat.S_ISREG(st.st_mode):
+            raise SigningKeyError(f"MAVLink signing key {path}: not a regular file")
+        if st.st_mode & 0o077:
+            raise SigningKeyError(f"MAVLink signing key {path}: accessible by group or others (mode "
+                                  f"{stat.S_IMODE(st.st_mode):04o}); it must be readable by the service "
+                                  f"only (chmod 600)")
+        data = os.read(fd, _MAX_KEY_FILE + 1)
+    finally:
+        os.close(fd)
+    if len(data) == SIGNING_KEY_BYTES:
+        return data
+    try:
+        key = bytes.fromhex(data.decode("ascii").strip()) if len(data) <= _MAX_KEY_FILE else b""
+    except (UnicodeDecodeError, ValueError):
+        key = b""
+    if len(key) != SIGNING_KEY_BYTES:
+        raise SigningKeyError(f"MAVLink signing key {path}: expected 32 raw bytes or 64 hex digits "
+                              f"({len(data)} bytes found)")
+    return key
+
+
+def signing_timestamp(unix_s: float) -> int:
+    """A UNIX time (s) as a signing timestamp (10 µs units since 2015-01-01 UTC)."""
+    return max(0, int((unix_s - SIGNING_EPOCH_UNIX_S) * 1e5))
+
+
+def enable_signing(mav: mavlink.MAVLink, key: bytes, link_id: int) -> None:
+    """Make ``mav`` sign what it packs, as link ``link_id``. Call :func:`advance_signing`
+    before each pack so the timestamps follow the clock."""
+    mav.signing.secret_key = key
+    mav.signing.link_id = link_id
+    mav.signing.sign_outgoing = True
+
+
+def advance_signing(mav: mavlink.MAVLink, *timestamps: int) -> None:
+    """The next signed packet's timestamp is at least each of ``timestamps`` (the local
+    time now; the newest accepted incoming timestamp, as the signing spec asks); pymavlink
+    adds one per packet, which keeps them strictly increasing."""
+    mav.signing.timestamp = max(mav.signing.timestamp, *timestamps)
+
+
+class SigningVerifier:
+    """MAVLink 2 signature check of whole frames, in the C library's order (so a forged
+    frame cannot move any state): the signature — SHA-256 of key + frame without its last
+    6 bytes, first 6 bytes — first, then the timestamp: strictly newer than the last one
+    accepted on its stream (link id, system, component), or for a stream not seen yet, at
+    most one minute behind the local timestamp. Accepting raises the local timestamp to
+    the frame's. At most ``max_streams`` streams are tracked; further new ones are refused
+    (only key holders can create streams, so this bounds memory, not access).
+
+    pymavlink's own ``check_signature`` stores a new timestamp before comparing the
+    signature, so one forged frame with a far-future timestamp would lock its stream out;
+    this is why the check lives here. ``timestamp``: the local timestamp (10 µs units since
+    2015), starting at the given value. The key is never shown (``repr``)."""
+
+    REASONS = ("unsigned", "bad_signature", "replayed", "too_many_streams")
+    """What :meth:`check` can refuse a frame for."""
+
+    __slots__ = ("_key", "_streams", "_max_streams", "timestamp")
+
+    def __init__(self, key: bytes, timestamp: int = 0, max_streams: int = 64) -> None:
+        if len(key) != SIGNING_KEY_BYTES:
+            raise SigningKeyError("MAVLink signing key: must be 32 bytes")
+        self._key = bytes(key)
+        self._streams: dict[tuple[int, int, int], int] = {}
+        self._max_streams = max_streams
+        self.timestamp = timestamp
+
+    def __repr__(self) -> str:
+        return f"SigningVerifier(streams={len(self._streams)}, timestamp={self.timestamp})"
+
+    def check(self, frame: bytes | bytearray) -> str | None:
+        """None if the whole frame ``frame`` (framing and CRC already checked) is signed
+        and acceptable, else the reason it is not (one of :attr:`REASONS`)."""
+        if frame[0] != mavlink.PROTOCOL_MARKER_V2 or not frame[2] & mavlink.MAVLINK_IFLAG_SIGNED:
+            return "unsigned"
+        body = bytes(frame[:-6])
+        if not hmac.compare_digest(hashlib.sha256(self._key + body).digest()[:6], bytes(frame[-6:])):
+            return "bad_signature"
+        stream = (frame[-13], frame[5], frame[6])
+        ts = int.from_bytes(frame[-12:-6], "little")
+        last = self._streams.get(stream)
+        if last is None:
+            if len(self._streams) >= self._max_streams:
+                return "too_many_streams"
+            if ts + _NEW_STREAM_LAG < self.timestamp:
+                return "replayed"
+        elif ts <= last:
+            return "replayed"
+        self._streams[stream] = ts
+        self.timestamp = max(self.timestamp, ts)
+        return None
+
+
 # --- time mapping ------------------------------------------------------------------------
 
 @dataclass(frozen=True)
@@ -129,6 +281,13 @@ class FcClock:
     the offset plus the smallest delay seen. FC time going back by more than the tolerance
     (reboot) or the offset falling by more than the jump threshold resets the map
     (``resets`` counts them). Mapped time = ``fc_time`` + offset.
+
+    Bounds, whatever the FC times (jumps either way, 0, 2⁶⁴−1 µs, stuck): for arrivals that
+    do not go back, a mapped time is never after its arrival and never more than
+    ``window_s + backward_tolerance_s`` before it — the current sample is in the window,
+    and any older offset in it is from an arrival at most ``window_s`` ago with an FC time
+    at most the tolerance ahead. It is clamped to the arrival: with FC times far from zero
+    (e.g. 2⁶⁴−1 µs ≈ 1.8·10¹³ s) ``fc_time + offset`` rounds by up to a few ms either way.
     """
 
     def __init__(self, config: FcClockConfig | None = None) -> None:
@@ -159,7 +318,7 @@ class FcClock:
         while window[0][0] < arrival - self.config.window_s:
             window.popleft()
         self._fc_max = fc_time if self._fc_max is None else max(self._fc_max, fc_time)
-        return fc_time + window[0][1]
+        return min(fc_time + window[0][1], arrival)
 
 
 # --- the decoder -------------------------------------------------------------------------
@@ -169,19 +328,44 @@ class FcDecoderConfig:
     """``target_system``: the FC's MAVLink system id, 0 to learn it (and the autopilot's
     component id) from the first autopilot HEARTBEAT. ``imu_id``: HIGHRES_IMU instance used.
     ``imu_latency_s`` / ``attitude_latency_s``: subtracted from the mapped time (the FC's
-    sampling-to-send delay plus the smallest transport delay, if known)."""
+    sampling-to-send delay plus the smallest transport delay, if known).
+    ``max_gyro_radps`` / ``max_accel_mps2``: an IMU sample with any axis beyond these is
+    not a measurement (beyond any FC gyro's or accelerometer's range: 2000 °/s = 35 rad/s,
+    32 g); ``quaternion_norm_tolerance``: an attitude quaternion whose norm is further
+    from 1 is not one (PX4 sends unit quaternions in float32, off by ~1e-7)."""
 
     target_system: int = field(default=0, metadata={"range": (0, 255)})
     imu_id: int = field(default=0, metadata={"range": (0, 255)})
     imu_latency_s: float = field(default=0.0, metadata={"range": (0.0, 1.0), "unit": "s"})
     attitude_latency_s: float = field(default=0.0, metadata={"range": (0.0, 1.0), "unit": "s"})
+    max_gyro_radps: float = field(default=50.0, metadata={"range": (1.0, 1000.0), "unit": "rad/s"})
+    max_accel_mps2: float = field(default=490.0, metadata={"range": (10.0, 10000.0), "unit": "m/s^2"})
+    quaternion_norm_tolerance: float = field(default=0.01, metadata={"range": (1e-6, 0.5)})
     clock: FcClockConfig = field(default_factory=FcClockConfig)
 
 
 _MAGIC_V1, _MAGIC_V2 = mavlink.PROTOCOL_MARKER_V1, mavlink.PROTOCOL_MARKER_V2
 _HEADER_V1, _HEADER_V2 = 6, 10
+_SIGNATURE_LEN = mavlink.MAVLINK_SIGNATURE_BLOCK_LEN
 _NOT_AUTOPILOT_TYPES = frozenset({mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
                                   mavlink.MAV_TYPE_GIMBAL, mavlink.MAV_TYPE_ADSB, mavlink.MAV_TYPE_CAMERA})
+
+
+def _payload_limits(cls: type[mavlink.MAVLink_message]) -> tuple[int, int]:
+    """(base, full) payload bytes of a message: without and with its MAVLink 2 extension
+    fields. pymavlink orders extension fields last and gives them defaults in ``__init__``."""
+    params = inspect.signature(cls.__init__).parameters
+    base = full = 0
+    for name, code, count in zip(cls.ordered_fieldnames, cls.native_format.decode()[1:], cls.array_lengths):
+        size = struct.calcsize("<" + code) * max(1, count)
+        full += size
+        if params[name].default is inspect.Parameter.empty:
+            base += size
+    return base, full
+
+
+PAYLOAD_LIMITS: dict[int, tuple[int, int]] = {i: _payload_limits(c) for i, c in mavlink.mavlink_map.items()}
+"""Message id → (base, full) payload length (bytes) in the common dialect."""
 
 
 def is_autopilot_heartbeat(msg: mavlink.MAVLink_heartbeat_message) -> bool:
@@ -191,39 +375,62 @@ def is_autopilot_heartbeat(msg: mavlink.MAVLink_heartbeat_message) -> bool:
 
 class FcDecoder:
     """MAVLink bytes → ``ImuSample``, ``AttitudeSample``, ``FcStatus``, ``CommandAck``,
-    ``FcLocalPosition``, ``FcText`` (``Decoder`` protocol, deterministic).
+    ``FcLocalPosition``, ``FcText`` (``Decoder`` protocol, deterministic; module docstring).
 
     Only messages of the target system are used; sensor, status and ack messages only from
     its autopilot component. ``own_ids`` = (system, component) we send as: an ack whose
-    target fields name someone else is not ours.
+    target fields name someone else is not ours. ``signing_key``: when given, only frames
+    signed with it are accepted (:class:`SigningVerifier`, starting from local timestamp 0,
+    so replay decides alike; the FC's own stream locks in with its first frame).
 
-    ``counters``: ``bytes``; ``frames`` (valid, any sender), ``mavlink1``/``mavlink2``,
-    ``signed``; ``bad_data`` (garbage runs, each counted once however long), ``bad_bytes``
-    (bytes skipped), ``bad_crc`` (candidate frames of a known id failing the CRC or length
-    checks); ``unknown_id`` (frames of ids the common dialect does not define);
-    ``other_system``, ``other_component``, ``before_target`` (before the first autopilot
-    HEARTBEAT), ``other_imu``, ``ack_other`` (acks for another sender), ``invalid_values``
-    (non-finite or zero-norm); ``clock_resets``. ``message_counts``: valid frames by name.
+    ``counters``: ``bytes`` fed; ``frames`` (complete frames, accepted or not: each is
+    either in ``message_counts`` or counted as ``unknown_id``, ``unsigned``,
+    ``bad_signature``, ``replayed`` or ``too_many_streams``), ``mavlink1``/``mavlink2``,
+    ``signed``; ``frame_bytes`` (bytes inside frames), ``bad_bytes`` (bytes skipped),
+    ``bad_data`` (garbage runs, each counted once however long) — every byte fed is in
+    exactly one of ``frame_bytes``, ``bad_bytes`` and :attr:`buffered`; candidates of a
+    known id (outside frames) failing the ``bad_length`` or ``bad_crc`` checks; frames
+    dropped for their sender or values: ``other_system``, ``other_component``,
+    ``before_target`` (before the first autopilot HEARTBEAT), ``other_imu``, ``ack_other``
+    (acks for another sender), ``invalid_values``; ``clock_resets``. ``message_counts``:
+    accepted frames by name.
     """
 
-    def __init__(self, config: FcDecoderConfig | None = None, own_ids: tuple[int, int] = (1, 191)) -> None:
+    def __init__(self, config: FcDecoderConfig | None = None, own_ids: tuple[int, int] = (1, 191),
+                 signing_key: bytes | None = None) -> None:
         self.config = config or FcDecoderConfig()
         self.own_ids = own_ids
         self.clock = FcClock(self.config.clock)
         self.counters: dict[str, int] = dict.fromkeys(
-            ("bytes", "frames", "mavlink1", "mavlink2", "signed", "bad_data", "bad_bytes", "bad_crc",
-             "unknown_id", "other_system", "other_component", "before_target", "other_imu", "ack_other",
-             "invalid_values", "clock_resets"), 0)
+            ("bytes", "frames", "mavlink1", "mavlink2", "signed", "frame_bytes", "bad_data", "bad_bytes",
+             "bad_length", "bad_crc", "unknown_id", *SigningVerifier.REASONS, "other_system", "other_component",
+             "before_target", "other_imu", "ack_other", "invalid_values", "clock_resets"), 0)
         self.message_counts: dict[str, int] = {}
         self.target: tuple[int, int] | None = None
         """(system, component) of the autopilot, once learned."""
         self.autopilot: int | None = None
         """MAV_AUTOPILOT of the target (12 = PX4)."""
+        self._verifier = None if signing_key is None else SigningVerifier(signing_key)
         self._mav = mavlink.MAVLink(None)
         self._buf = bytearray()
         self._base = 0  # stream offset of _buf[0]
-        self._shadow_end = 0  # stream offset where the last unknown-id frame ends
+        self._covered_end = 0  # stream offset where the last frame seen (accepted or not) ends
         self._in_garbage = False
+
+    @property
+    def signing(self) -> bool:
+        """Signatures are verified (a key was given)."""
+        return self._verifier is not None
+
+    @property
+    def signing_timestamp(self) -> int:
+        """Newest signing timestamp accepted (10 µs since 2015), 0 without signing."""
+        return 0 if self._verifier is None else self._verifier.timestamp
+
+    @property
+    def buffered(self) -> int:
+        """Bytes held back (a frame incomplete so far) and not yet counted anywhere."""
+        return len(self._buf) - max(0, min(len(self._buf), self._covered_end - self._base))
 
     # -- framing --
 
@@ -254,16 +461,9 @@ class FcDecoder:
                 continue
             if n - i < length:
                 break  # frame incomplete
-            frame = buf[i:i + length]
-            try:
-                msg = self._mav.decode(frame)
-            except mavlink.MAVError:
-                if self._base + i >= self._shadow_end:
-                    self.counters["bad_crc"] += 1
-                self._skip(i, i + 1)
-                i += 1
-                continue
-            if isinstance(msg, mavlink.MAVLink_unknown):
+            v2 = b == _MAGIC_V2
+            limits = PAYLOAD_LIMITS.get(buf[i + 7] | buf[i + 8] << 8 | buf[i + 9] << 16 if v2 else buf[i + 5])
+            if limits is None:
                 # Without its CRC_EXTRA an unknown id cannot be checked: it counts as a frame
                 # when another frame starts right behind it, but its bytes are still scanned
                 # (without counting them as garbage), so noise that happens to look like an
@@ -271,24 +471,55 @@ class FcDecoder:
                 if i + length == n:
                     break
                 if buf[i + length] in (_MAGIC_V1, _MAGIC_V2):
+                    self._frame(i, length, b, buf[i + 2] if v2 else 0)
                     self.counters["unknown_id"] += 1
-                    self._accept(frame)
-                    self._shadow_end = max(self._shadow_end, self._base + i + length)
                 else:
                     self._skip(i, i + 1)
                 i += 1
                 continue
-            self._accept(frame)
-            i += length
+            # MAVLink 2 trims trailing zeros down to one byte; MAVLink 1 has all base fields.
+            if not (1 if v2 else limits[0]) <= buf[i + 1] <= limits[1]:
+                self._candidate_failed("bad_length", i)
+                i += 1
+                continue
+            frame = buf[i:i + length]
+            try:
+                msg = self._mav.decode(frame)
+            except mavlink.MAVError:
+                self._candidate_failed("bad_crc", i)
+                i += 1
+                continue
+            if self._verifier is not None:
+                reason = self._verifier.check(frame)
+                if reason is not None:
+                    # A frame, but not trusted to hide what it covers: scanned through.
+                    self._frame(i, length, b, frame[2] if v2 else 0)
+                    self.counters[reason] += 1
+                    i += 1
+                    continue
+            self._frame(i, length, b, frame[2] if v2 else 0)
+            # Unverified, a signature is 13 bytes anyone could have put there (the CRC
+            # ends before it): a signed frame cut short in it would take the next frame's
+            # first bytes as its signature. So without a key the scan goes on where the
+            # CRC ends.
+            unverified = v2 and frame[2] & mavlink.MAVLINK_IFLAG_SIGNED and self._verifier is None
+            i += length - _SIGNATURE_LEN if unverified else length
             self._handle(t, msg, out)
         del buf[:i]
         self._base += i
         self.counters["clock_resets"] = self.clock.resets
         return out
 
+    def _candidate_failed(self, reason: str, i: int) -> None:
+        """A candidate at ``buf[i]`` is not a frame: one byte skipped; counted under
+        ``reason`` unless it lies inside a frame already seen (it is not noise then)."""
+        if self._base + i >= self._covered_end:
+            self.counters[reason] += 1
+        self._skip(i, i + 1)
+
     def _skip(self, start: int, end: int) -> None:
-        """Bytes ``buf[start:end]`` are not a frame; those inside an unknown frame are not garbage."""
-        n = end - max(start, min(end, self._shadow_end - self._base))
+        """Bytes ``buf[start:end]`` are not a frame; those inside a frame seen are not garbage."""
+        n = end - max(start, min(end, self._covered_end - self._base))
         if n <= 0:
             return
         self.counters["bad_bytes"] += n
@@ -296,15 +527,22 @@ class FcDecoder:
             self._in_garbage = True
             self.counters["bad_data"] += 1
 
-    def _accept(self, frame: bytearray) -> None:
+    def _frame(self, i: int, length: int, magic: int, flags: int = 0) -> None:
+        """A complete frame at ``buf[i:i + length]``: counted, its bytes covered."""
         self._in_garbage = False
-        self.counters["frames"] += 1
-        if frame[0] == _MAGIC_V2:
-            self.counters["mavlink2"] += 1
-            if frame[2] & mavlink.MAVLINK_IFLAG_SIGNED:
-                self.counters["signed"] += 1
+        c = self.counters
+        c["frames"] += 1
+        start, end = self._base + i, self._base + i + length
+        new = end - max(start, self._covered_end)
+        if new > 0:
+            c["frame_bytes"] += new
+            self._covered_end = end
+        if magic == _MAGIC_V2:
+            c["mavlink2"] += 1
+            if flags & mavlink.MAVLINK_IFLAG_SIGNED:
+                c["signed"] += 1
         else:
-            self.counters["mavlink1"] += 1
+            c["mavlink1"] += 1
 
     # -- messages --
 
@@ -348,18 +586,21 @@ class FcDecoder:
         if msg.id != self.config.imu_id:
             self.counters["other_imu"] += 1
             return None
-        gyro = np.array([msg.xgyro, msg.ygyro, msg.zgyro], dtype=float)
-        accel = np.array([msg.xacc, msg.yacc, msg.zacc], dtype=float)
-        if not (np.all(np.isfinite(gyro)) and np.all(np.isfinite(accel))):
+        gyro = (msg.xgyro, msg.ygyro, msg.zgyro)
+        accel = (msg.xacc, msg.yacc, msg.zacc)
+        g, a = self.config.max_gyro_radps, self.config.max_accel_mps2
+        # abs(v) <= limit is False for NaN as well as for inf and absurd values.
+        if not (all(abs(v) <= g for v in gyro) and all(abs(v) <= a for v in accel)):
             self.counters["invalid_values"] += 1
             return None
         t_fc = self.clock.update(t, msg.time_usec * 1e-6)
-        return ImuSample(t_fc - self.config.imu_latency_s, frd_to_flu(gyro), frd_to_flu(accel))
+        return ImuSample(t_fc - self.config.imu_latency_s, frd_to_flu(np.array(gyro, dtype=float)),
+                         frd_to_flu(np.array(accel, dtype=float)))
 
     def _attitude(self, t: float, msg) -> AttitudeSample | None:
         q = np.array([msg.q1, msg.q2, msg.q3, msg.q4], dtype=float)
         norm = float(np.linalg.norm(q))
-        if not (np.isfinite(norm) and norm > 0.5):
+        if not abs(norm - 1.0) <= self.config.quaternion_norm_tolerance:
             self.counters["invalid_values"] += 1
             return None
         t_fc = self.clock.update(t, msg.time_boot_ms * 1e-3)
@@ -408,7 +649,7 @@ def _frame_length(buf: bytearray, i: int) -> int | None:
     flags = buf[i + 2]
     if flags & ~mavlink.MAVLINK_IFLAG_SIGNED:
         return None
-    return _HEADER_V2 + payload + 2 + (mavlink.MAVLINK_SIGNATURE_BLOCK_LEN if flags & mavlink.MAVLINK_IFLAG_SIGNED else 0)
+    return _HEADER_V2 + payload + 2 + (_SIGNATURE_LEN if flags & mavlink.MAVLINK_IFLAG_SIGNED else 0)
 
 
 def _text(raw: bytes | str) -> str:
