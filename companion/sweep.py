@@ -278,7 +278,7 @@ def fly_case(spec: FlightSpec, overrides: tuple[str, ...]) -> dict:
     args = argparse.Namespace(
         trajectory=spec.trajectory, mode=spec.mode, delay=spec.delay, seed=spec.seed, preset=spec.preset,
         config=list(spec.config), noise=list(spec.noise) + list(overrides), world=[], no_compensation=False,
-        plot=None, state="ekf", controller="mpc", compare=False, datasheet=spec.datasheet,
+        plot=None, state="ekf", controller="mpc", compare=False, datasheet=spec.datasheet, fault=[],
     )
     try:
         result, _ = run_fly(args)
