@@ -69,16 +69,20 @@ import queue
 import threading
 import time
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import datetime, timezone
 from importlib import metadata as package_metadata
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Iterator, Mapping
 
+import lz4.frame
 import numpy as np
+import zstandard
 from mcap.exceptions import InvalidMagic
 from mcap.records import Channel, Message, Metadata
-from mcap.stream_reader import StreamReader
+from mcap.records import Chunk as McapChunk
+from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.writer import MCAP0_MAGIC as _MAGIC
 from mcap.writer import CompressionType, Writer
 
 from estimator import AttitudeSample, GnssFix, ImuSample, MagSample, NavState
@@ -100,6 +104,11 @@ ESTIMATOR_INPUTS = (ImuSample, GnssFix, MagSample, AttitudeSample)
 decoder yields, e.g. FC status, does not touch the estimator)."""
 
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+_MAX_CHUNK_SIZE = 1 << 28
+MAX_CHUNK_BYTES = 2 * _MAX_CHUNK_SIZE
+"""Largest decompressed chunk the reader opens (twice the largest ``chunk_size_bytes`` a
+recorder takes: a chunk ends after the message that crosses it). A chunk that claims or
+holds more ends the reading like damage: a few kB of crafted zstd can hold gigabytes."""
 _STATE_FIELDS = ("p", "v", "q", "omega", "gyro_bias", "accel_bias")
 _NS_MAX = 2 ** 64 - 1
 
@@ -123,7 +132,7 @@ class RecorderConfig:
     covariance: str = field(default="diagonal", metadata={"choices": ("diagonal", "full")})
     flush_interval_s: float = field(default=1.0, metadata={"range": (0.01, 60.0), "unit": "s"})
     fsync: bool = True
-    chunk_size_bytes: int = field(default=1 << 20, metadata={"range": (1024, 1 << 28), "unit": "B"})
+    chunk_size_bytes: int = field(default=1 << 20, metadata={"range": (1024, _MAX_CHUNK_SIZE), "unit": "B"})
     queue_high_water: int = field(default=10000, metadata={"range": (10, 100_000_000)})
 
 
@@ -562,30 +571,125 @@ class EventRecord:
 Record = RawRecord | EstimateRecord | SetpointRecord | EventRecord
 
 
-def _float(x) -> float:
-    return math.nan if x is None else float(x)
+_JSON_NUMBERS = (int, float, type(None))  # null: how a NaN is written
 
 
-def _decode(topic: str, message: Message) -> Record | None:
+def _field(d: dict, name: str):
+    try:
+        return d[name]
+    except KeyError:
+        raise ValueError(f"no {name!r}") from None
+
+
+def _float(d: dict, name: str) -> float:
+    """A number (null: NaN) field as a float."""
+    x = _field(d, name)
+    if type(x) not in _JSON_NUMBERS:
+        raise ValueError(f"{name!r} is not a number")
+    try:
+        return math.nan if x is None else float(x)
+    except OverflowError:  # a JSON integer beyond any float
+        raise ValueError(f"{name!r} is out of range") from None
+
+
+def _time(d: dict) -> float:
+    t = _float(d, "t")
+    if not math.isfinite(t):
+        raise ValueError("'t' is not finite")
+    return t
+
+
+def _vector(d: dict, name: str, n: int | None = None) -> np.ndarray:
+    """A list of numbers (null: NaN) field, of ``n`` of them if given, as a float array."""
+    x = _field(d, name)
+    if type(x) is not list or (n is not None and len(x) != n) or not all(type(v) in _JSON_NUMBERS for v in x):
+        raise ValueError(f"{name!r} is not a list of {n or 'some'} numbers")
+    try:
+        return np.array(x, dtype=float)
+    except OverflowError:
+        raise ValueError(f"{name!r} is out of range") from None
+
+
+def _text(d: dict, name: str, kind: type = str):
+    x = _field(d, name)
+    if type(x) is not kind:
+        raise ValueError(f"{name!r} is not a {kind.__name__}")
+    return x
+
+
+def _base64_field(d: dict, name: str) -> bytes:
+    return base64.b64decode(_text(d, name), validate=True)  # binascii.Error is a ValueError
+
+
+def _decode(topic: str | None, message: Message) -> Record | None:
+    """The record a message holds; None for a topic this version does not know; ValueError
+    (or RecursionError, for JSON nested beyond the parser) for anything malformed."""
+    if topic is None:
+        raise ValueError(f"message on channel {message.channel_id}, which was never announced")
+    if not (topic.startswith(RAW_PREFIX) or topic in (TOPIC_ESTIMATE, TOPIC_SETPOINT, TOPIC_EVENT)):
+        return None
     d = json.loads(message.data)
+    if type(d) is not dict:
+        raise ValueError("not a JSON object")
+    t = _time(d)
     if topic.startswith(RAW_PREFIX):
-        return RawRecord(topic[len(RAW_PREFIX):], float(d["t"]), base64.b64decode(d["data"]), message.sequence)
+        return RawRecord(topic[len(RAW_PREFIX):], t, _base64_field(d, "data"), message.sequence)
     if topic == TOPIC_ESTIMATE:
-        full, diag = d.get("covariance"), d.get("covariance_diagonal")
         P = None
-        if full is not None:
-            P = np.frombuffer(base64.b64decode(full), dtype="<f8").astype(float)
-            P = P.reshape(math.isqrt(P.size), -1)
-        return EstimateRecord(float(d["t"]), **{name: np.array(d[name], dtype=float) for name in _STATE_FIELDS},
-                              covariance_diagonal=None if diag is None else np.array(diag, dtype=float),
-                              covariance=P)
+        if d.get("covariance") is not None:
+            raw = _base64_field(d, "covariance")
+            n = math.isqrt(len(raw) // 8)
+            if n == 0 or n * n * 8 != len(raw):
+                raise ValueError("'covariance' is not a square float64 matrix")
+            P = np.frombuffer(raw, dtype="<f8").astype(float).reshape(n, n)
+        diag = None if d.get("covariance_diagonal") is None else _vector(d, "covariance_diagonal")
+        return EstimateRecord(t, **{name: _vector(d, name, 4 if name == "q" else 3) for name in _STATE_FIELDS},
+                              covariance_diagonal=diag, covariance=P)
     if topic == TOPIC_SETPOINT:
-        return SetpointRecord(float(d["t"]), np.array(d["body_rates"], dtype=float), _float(d["thrust_normalized"]),
-                              np.array(d["angular_accel"], dtype=float), _float(d["thrust"]), d["source"],
-                              _float(d["solve_ms"]))
-    if topic == TOPIC_EVENT:
-        return EventRecord(float(d["t"]), d["kind"], d["detail"])
-    return None  # a topic this version does not know
+        return SetpointRecord(t, _vector(d, "body_rates", 3), _float(d, "thrust_normalized"),
+                              _vector(d, "angular_accel", 3), _float(d, "thrust"), _text(d, "source"),
+                              _float(d, "solve_ms"))
+    return EventRecord(t, _text(d, "kind"), _text(d, "detail", dict))
+
+
+def _check_magic(f, path: Path) -> bool:
+    """False for a file that is a proper prefix of the MCAP magic (empty, or cut within
+    it: a truncated recording); raises ValueError for one that does not start with it."""
+    head = f.read(len(_MAGIC))
+    f.seek(0)
+    if head != _MAGIC[:len(head)]:
+        raise ValueError(f"{path}: not an MCAP file")
+    return len(head) == len(_MAGIC)
+
+
+def _chunk_records(chunk: McapChunk) -> list:
+    """The records in a chunk, decompressed within :data:`MAX_CHUNK_BYTES` and checked
+    against its size and CRC; ValueError for one that is beyond the bound or not what it
+    claims (mcap's own reader decompresses whatever a zstd frame or lz4 holds)."""
+    size = chunk.uncompressed_size
+    if size > MAX_CHUNK_BYTES:
+        raise ValueError(f"chunk of {size} bytes is beyond the bound of {MAX_CHUNK_BYTES}")
+    if chunk.compression == "zstd":
+        data = zstandard.ZstdDecompressor().stream_reader(chunk.data, read_across_frames=True).read(size + 1)
+    elif chunk.compression == "lz4":
+        data = lz4.frame.LZ4FrameDecompressor().decompress(chunk.data, max_length=size + 1)
+    elif chunk.compression == "":
+        data = chunk.data
+    else:
+        raise ValueError(f"chunk compression {chunk.compression!r} is not supported")
+    if len(data) != size:
+        raise ValueError(f"chunk holds {'more than ' if len(data) > size else ''}{len(data)} bytes, claims {size}")
+    return breakup_chunk(replace(chunk, compression="", data=data), validate_crc=True)
+
+
+def _mcap_records(f) -> Iterator:
+    """The records of an MCAP stream in file order, chunks opened by :func:`_chunk_records`;
+    CRCs validated, so a damaged chunk ends the reading like a truncation, never wrong data."""
+    for record in StreamReader(f, validate_crcs=True, emit_chunks=True).records:
+        if isinstance(record, McapChunk):
+            yield from _chunk_records(record)
+        else:
+            yield record
 
 
 def _topic(record: Record) -> str:
@@ -598,15 +702,19 @@ class RecordingReader:
     """Iterator over a recording's records in file order (see :func:`read_recording`).
 
     After the iteration: ``complete`` (the footer was reached), ``truncated`` (the file ends
-    early or is damaged at its end, e.g. the writer was killed) with ``error`` saying what
-    stopped the reading, ``records`` read. A file that is not MCAP raises ``ValueError``.
+    early or is damaged, e.g. the writer was killed; reading stops there) with ``error``
+    saying what stopped the reading, ``records`` read, ``bad_records``: messages that were
+    malformed (not JSON, a field missing or of the wrong type or shape, a time that is not
+    finite, on a channel never announced), counted and skipped. A file that does not start
+    with the MCAP magic raises ``ValueError`` (one that is a prefix of it reads as truncated,
+    empty); nothing else is raised.
     """
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
         self.complete = self.truncated = False
         self.error: str | None = None
-        self.records = 0
+        self.records = self.bad_records = 0
         self._records = self._read()
 
     def __iter__(self) -> RecordingReader:
@@ -617,10 +725,11 @@ class RecordingReader:
 
     def _read(self) -> Iterator[Record]:
         with self.path.open("rb") as f:
-            # CRCs validated: a damaged chunk ends the reading like a truncation, never wrong data.
-            stream = StreamReader(f, validate_crcs=True).records
+            if not _check_magic(f, self.path):
+                self.truncated, self.error = True, "ends inside the MCAP magic"
+                return
+            stream = _mcap_records(f)
             topics: dict[int, str] = {}
-            started = False
             while True:
                 try:
                     record = next(stream)
@@ -628,18 +737,19 @@ class RecordingReader:
                     self.complete = True
                     return
                 except InvalidMagic:
-                    if not started:
-                        raise ValueError(f"{self.path}: not an MCAP file") from None
                     self.truncated, self.error = True, "invalid closing magic"
                     return
                 except Exception as e:  # whatever the tail of an unfinished file makes the parser raise
                     self.truncated, self.error = True, f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
                     return
-                started = True
                 if isinstance(record, Channel):
                     topics[record.id] = record.topic
                 elif isinstance(record, Message):
-                    decoded = _decode(topics[record.channel_id], record)
+                    try:
+                        decoded = _decode(topics.get(record.channel_id), record)
+                    except (ValueError, RecursionError):
+                        self.bad_records += 1
+                        continue
                     if decoded is not None:
                         self.records += 1
                         yield decoded
@@ -652,19 +762,29 @@ def read_recording(path: str | Path) -> RecordingReader:
 
 
 def recording_metadata(path: str | Path) -> dict:
-    """The ``companion`` metadata (each key decoded from JSON), ``{}`` if the file ends
-    before it. It is written right after the header, so truncated files have it."""
+    """The ``companion`` metadata (each key decoded from JSON; a value that is not JSON is
+    left out), ``{}`` if the file ends before it. It is written right after the header, so
+    truncated files have it. ValueError for a file that is not MCAP."""
     with Path(path).open("rb") as f:
+        if not _check_magic(f, Path(path)):
+            return {}
         stream = StreamReader(f, emit_chunks=True).records
         while True:
             try:
                 record = next(stream)
-            except InvalidMagic:
-                raise ValueError(f"{path}: not an MCAP file") from None
             except Exception:  # end of the file (or its damaged end) before the metadata
                 return {}
             if isinstance(record, Metadata) and record.name == METADATA_NAME:
-                return {k: json.loads(v) for k, v in record.metadata.items()}
+                return dict(_json_entries(record.metadata))
+
+
+def _json_entries(entries: Mapping[str, str]) -> Iterator[tuple[str, Any]]:
+    """The entries whose values are JSON, decoded; the others skipped."""
+    for k, v in entries.items():
+        try:
+            yield k, json.loads(v)
+        except (ValueError, RecursionError):
+            continue
 
 
 # --- replay -------------------------------------------------------------------------------
@@ -680,6 +800,7 @@ class ReplayResult:
     ``skipped_chunks`` per link without a decoder, ``measurements`` per type fed to the
     estimator, ``decoder_counters`` after the replay. ``t`` (k,) and ``recorded`` /
     ``replayed``: per field (k, n) arrays for plotting, NaN rows where there was no state.
+    ``bad_records``: malformed messages skipped (see :class:`RecordingReader`).
     """
 
     estimates: int = 0
@@ -693,6 +814,7 @@ class ReplayResult:
     decoder_counters: dict[str, dict] = field(default_factory=dict)
     truncated: bool = False
     error: str | None = None
+    bad_records: int = 0
     t: np.ndarray = field(default_factory=lambda: np.zeros(0))
     recorded: dict[str, np.ndarray] = field(default_factory=dict)
     replayed: dict[str, np.ndarray] = field(default_factory=dict)
@@ -708,7 +830,7 @@ class ReplayResult:
                 "no_state": self.no_state,
                 "max_abs_diff": self.max_abs_diff, "chunks": self.chunks, "skipped_chunks": self.skipped_chunks,
                 "measurements": self.measurements, "decoder_counters": self.decoder_counters,
-                "truncated": self.truncated, "error": self.error}
+                "truncated": self.truncated, "error": self.error, "bad_records": self.bad_records}
 
 
 def _recorded_fields(r: EstimateRecord) -> dict[str, np.ndarray]:
@@ -731,11 +853,12 @@ def _state_fields(s: NavState) -> dict[str, np.ndarray]:
 
 
 def _plot_rows(rows: list[dict[str, np.ndarray] | None]) -> dict[str, np.ndarray]:
-    """Per field (k, n): the rows stacked, NaN where a row has no state (or not the field)."""
+    """Per field (k, n): the rows stacked, NaN where a row has no state (or not the field,
+    or the field in another size than the first row that has it)."""
     out = {}
     for name in (*_STATE_FIELDS, "covariance_diagonal"):
         n = next((r[name].size for r in rows if r is not None and name in r), 0)
-        out[name] = np.array([r[name] if r is not None and name in r else np.full(n, np.nan)
+        out[name] = np.array([r[name] if r is not None and name in r and r[name].size == n else np.full(n, np.nan)
                               for r in rows]).reshape(len(rows), n)
     return out
 
@@ -795,7 +918,7 @@ def replay(path: str | Path, decoders: Mapping[str, Decoder], estimator) -> Repl
     res.max_abs_diff = diff
     res.chunks, res.bytes, res.skipped_chunks, res.measurements = dict(chunks), dict(nbytes), dict(skipped), dict(kinds)
     res.decoder_counters = {link: dict(getattr(d, "counters", {})) for link, d in decoders.items()}
-    res.truncated, res.error = reader.truncated, reader.error
+    res.truncated, res.error, res.bad_records = reader.truncated, reader.error, reader.bad_records
     res.t = np.array(times, dtype=float)
     res.recorded, res.replayed = _plot_rows(rec_rows), _plot_rows(rep_rows)
     return res
@@ -805,7 +928,8 @@ def inspect_recording(path: str | Path) -> dict:
     """Summary of a recording for ``companion inspect``: ``duration_s`` (first to last
     record time), ``records`` per topic, ``links`` (chunks and bytes per link),
     ``estimates``, ``setpoints`` / ``setpoint_sources``, ``events``
-    by kind, ``truncated`` / ``complete`` / ``error``, ``file_bytes``, ``metadata_keys``."""
+    by kind, ``truncated`` / ``complete`` / ``error``, ``bad_records``, ``file_bytes``,
+    ``metadata_keys``."""
     path = Path(path)
     topics, links_chunks, links_bytes, sources, events = Counter(), Counter(), Counter(), Counter(), Counter()
     t0, t1 = math.inf, -math.inf
@@ -822,7 +946,7 @@ def inspect_recording(path: str | Path) -> dict:
             events[r.kind] += 1
     return {
         "path": str(path), "file_bytes": path.stat().st_size, "complete": reader.complete,
-        "truncated": reader.truncated, "error": reader.error,
+        "truncated": reader.truncated, "error": reader.error, "bad_records": reader.bad_records,
         "duration_s": t1 - t0 if reader.records else 0.0, "t_start": t0 if reader.records else None,
         "t_end": t1 if reader.records else None, "records": dict(topics),
         "links": {k: {"chunks": links_chunks[k], "bytes": links_bytes[k]} for k in sorted(links_chunks)},
