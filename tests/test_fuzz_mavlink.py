@@ -408,8 +408,8 @@ def values_case(seed: int, n: int, chunk_seed: int, max_chunk: int) -> Counter:
     assert dec.counters["invalid_values"] == invalid
     samples = sum(dec.message_counts.get(k, 0) for k in ("HIGHRES_IMU", "ATTITUDE_QUATERNION")) - invalid
     assert samples == valid
-    return decoder_stats(dec) + Counter(expected=len(frames), recovered=len(dec.accepted), samples=valid,
-                                        invalid_expected=invalid)
+    return decoder_stats(dec) + Counter(expected=len(frames), recovered=len(dec.accepted), samples_expected=valid,
+                                        samples_emitted=samples)
 
 
 def clock_case(fc_times: list[float], gaps: list[float]) -> Counter:
@@ -423,7 +423,7 @@ def clock_case(fc_times: list[float], gaps: list[float]) -> Counter:
         if clock.resets != resets:
             assert abs(mapped - arrival) <= 1e-15 * abs(fc) + 1e-9
             resets = clock.resets
-    return Counter(samples=len(fc_times), resets=clock.resets)
+    return Counter(clock_samples=len(fc_times), clock_map_resets=clock.resets)
 
 
 SIGNING_KINDS = ("good",) * 6 + ("wrong_key", "unsigned", "unsigned_v1", "replay", "jump_ahead", "restart_behind",

@@ -87,13 +87,13 @@ def write_sample(path: Path, compression: str, seconds: float = 1.0) -> None:
 _SAMPLES: dict[str, bytes] = {}
 
 
-def samples(directory: Path) -> dict[str, bytes]:
-    """The sample recordings' bytes by compression (written once per process)."""
+def samples(directory: Path, seconds: float = 1.0) -> dict[str, bytes]:
+    """The sample recordings' bytes by compression (written by the first call in a process)."""
     if not _SAMPLES:
         for compression in COMPRESSIONS:
             path = directory / f"sample_{compression}.mcap"
             path.unlink(missing_ok=True)
-            write_sample(path, compression)
+            write_sample(path, compression, seconds)
             _SAMPLES[compression] = path.read_bytes()
     return _SAMPLES
 
