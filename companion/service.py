@@ -15,6 +15,7 @@ latency reported); with no IMU the loop still ticks on a timer, so a silent FC i
 from __future__ import annotations
 
 import dataclasses
+import gc
 import json
 import logging
 import math
@@ -391,6 +392,10 @@ class Service:
         self.fc.start()
         for link in self.serial.values():
             link.start()
+        # Everything built so far (solver, tables, modules) lives as long as the process: take
+        # it out of the collector's generations, so a full collection cannot stall a tick.
+        gc.collect()
+        gc.freeze()
         self.notifier.ready()
         self._event(self.clock(), "started", {"recording": str(self.recording_path) if self.recording_path else None})
         next_health = 0.0
