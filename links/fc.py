@@ -39,7 +39,10 @@ from estimator.measurements import AttitudeSample, ImuSample
 
 from .base import Chunk, Clock, Sink
 from .fc_connection import MavlinkEndpoint, parse_connection
-from .fc_decoder import PX4_MODES, CommandAck, FcDecoder, FcDecoderConfig, FcStatus
+from .fc_decoder import (
+    PX4_MODES, CommandAck, FcDecoder, FcDecoderConfig, FcStatus, advance_signing, enable_signing, load_signing_key,
+    signing_timestamp,
+)
 from .frames import flu_to_frd
 
 _log = logging.getLogger(__name__)
@@ -50,6 +53,7 @@ _READ_SIZE = 4096  # stream reads; a UDP recv returns one whole datagram whateve
 _TICK_S = 0.02  # service thread period: heartbeat, link watch, rates, command retries
 _RATE_WINDOW_S = 1.0
 _FORCE_DISARM = 21196.0  # MAV_CMD_COMPONENT_ARM_DISARM param2 magic: disarm even in flight
+_SIGNING_LINK_ID = 0  # our one link; a restart continues the stream with later (wall-clock) timestamps
 
 
 @dataclass(frozen=True)
@@ -68,6 +72,16 @@ class FcLinkConfig:
     exponential backoff while a device cannot be opened. ``poll_s``: the reader's wait for
     data (bounds ``stop``). ``silence_reopen_s``: a serial port silent this long is reopened
     (a re-enumerated USB adapter can leave the old descriptor quiet, not failing).
+
+    ``signing_key_file``: MAVLink 2 signing (None: off). The file holds the 32-byte secret
+    key, as exactly 32 raw bytes or as 64 hex digits (e.g. ``openssl rand -hex 32 > key;
+    chmod 600 key``), and must be readable by the service only: the link refuses to start
+    (``SigningKeyError``, a ``ValueError`` naming the file, never the key) when it is
+    missing, not a regular file, accessible by group or others, or in neither form. With a
+    key, every frame sent is signed (link id 0, timestamps from the wall clock, never
+    behind the newest accepted) and only frames correctly signed with it are accepted
+    (``FcDecoder``; the others are counted and dropped). Only the path is configuration:
+    the key itself is in no config dump, repr, health, counter, log or recording.
     """
 
     connection: str = "udpin://0.0.0.0:14540"
@@ -86,6 +100,7 @@ class FcLinkConfig:
     reconnect_max_s: float = field(default=5.0, metadata={"range": (0.001, 600.0), "unit": "s"})
     poll_s: float = field(default=0.05, metadata={"range": (0.001, 1.0), "unit": "s"})
     silence_reopen_s: float = field(default=5.0, metadata={"range": (0.1, 600.0), "unit": "s"})
+    signing_key_file: str | None = None
     decoder: FcDecoderConfig = field(default_factory=FcDecoderConfig)
 
     def __post_init__(self) -> None:
@@ -98,9 +113,16 @@ class FcLinkConfig:
     def endpoint(self) -> MavlinkEndpoint:
         return parse_connection(self.connection, self.baudrate)
 
-    def make_decoder(self) -> FcDecoder:
-        """The decoder this link runs (replay builds the same one from the same config)."""
-        return FcDecoder(self.decoder, own_ids=(self.source_system, self.source_component))
+    def signing_key(self) -> bytes | None:
+        """The key in ``signing_key_file`` (None without one); raises ``SigningKeyError``."""
+        return None if self.signing_key_file is None else load_signing_key(self.signing_key_file)
+
+    def make_decoder(self, signing_key: bytes | None = None) -> FcDecoder:
+        """The decoder this link runs (replay builds the same one from the same config,
+        which needs the key file to verify the recorded signatures): with ``signing_key``,
+        else the key of ``signing_key_file`` if one is configured."""
+        key = signing_key if signing_key is not None else self.signing_key()
+        return FcDecoder(self.decoder, own_ids=(self.source_system, self.source_component), signing_key=key)
 
 
 @dataclass
@@ -124,16 +146,26 @@ class FcLink:
     ``commands_denied`` (any other final result), ``command_retries``, ``command_timeouts``,
     ``interval_requests``, ``interval_rerequests`` (rate far off), ``link_lost``,
     ``send_dropped`` (no connection, no FC known yet, no UDP peer yet), ``write_errors``.
+
+    ``wall_clock``: UNIX time (s), read only for signing timestamps. A configured signing
+    key that cannot be used raises ``SigningKeyError`` here, before anything starts.
     """
 
-    def __init__(self, config: FcLinkConfig, sink: Sink, clock: Clock = time.monotonic) -> None:
+    def __init__(self, config: FcLinkConfig, sink: Sink, clock: Clock = time.monotonic,
+                 wall_clock: Clock = time.time) -> None:
         self.config = config
         self.endpoint = config.endpoint
-        self.decoder = config.make_decoder()
+        key = config.signing_key()
+        self.decoder = config.make_decoder(key)
         self._sink = sink
         self._clock = clock
+        self._wall_clock = wall_clock
         self._t0 = clock()
         self._mav = mavlink.MAVLink(None, srcSystem=config.source_system, srcComponent=config.source_component)
+        self._signing = key is not None
+        if key is not None:
+            enable_signing(self._mav, key, _SIGNING_LINK_ID)
+            _log.info("fc: MAVLink 2 signing on (key from %s)", config.signing_key_file)
         self._conn = None
         self._io_lock = threading.Lock()  # the connection (recv and write) and the encoder's seq
         self._acks = threading.Condition()  # pending commands and ack bookkeeping
@@ -198,7 +230,8 @@ class FcLink:
         """``state`` (``no_device`` | ``waiting`` for a first heartbeat | ``connected`` |
         ``lost``), ``connection``, ``target``, ``armed``, ``mode``, ``system_status``,
         ``heartbeat_age_s``, ``last_data_age_s``, ``rates_hz``, ``clock_offset_s``,
-        ``counters``, ``messages`` (valid frames by name)."""
+        ``signing`` (frames signed and verified), ``counters``, ``messages`` (valid frames by
+        name)."""
         now = self._clock()
         status, last_hb, last_data = self._status, self._last_heartbeat_t, self._last_data_t
         if self._conn is None:
@@ -218,6 +251,7 @@ class FcLink:
             "last_data_age_s": None if last_data is None else now - last_data,
             "rates_hz": dict(self.rates_hz),
             "clock_offset_s": self.decoder.clock.offset,
+            "signing": self._signing,
             "counters": self.counters,
             "messages": dict(self.decoder.message_counts),
         }
@@ -336,6 +370,8 @@ class FcLink:
             if conn is None or (getattr(conn, "udp_server", False) and not conn.clients):
                 self._counters["send_dropped"] += 1
                 return False
+            if self._signing:
+                advance_signing(self._mav, signing_timestamp(self._wall_clock()), self.decoder.signing_timestamp)
             buf = msg.pack(self._mav)
             self._mav.seq = (self._mav.seq + 1) % 256
             if conn.write(buf) == -1:  # mavserial's failure value; sockets swallow their errors

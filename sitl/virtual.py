@@ -32,6 +32,13 @@ a few read-only parameters answer PARAM_REQUEST_LIST/READ; TIMESYNC is answered.
 offboard-loss failsafe is the FC model's; auto-disarm after landing (COM_DISARM_LAND) and
 before take-off (COM_DISARM_PRFLT) is done here.
 
+Signing (``signing_key_file``): both MAVLink links enforce MAVLink 2 signing as PX4 does when
+it is required — everything sent is signed, and a message that is not correctly signed with
+the key (unsigned, wrong key, replayed timestamp) is dropped and counted per link
+(``rx_unsigned``, ``rx_bad_signature``, ``rx_replayed``; see ``sitl.virtual_mavlink``):
+such a COMMAND_LONG gets no ACK, such a SET_ATTITUDE_TARGET moves nothing. The vehicle's
+signing clock is ``utc_epoch_s`` plus the time since construction.
+
 Truth for evaluation (t on this process's monotonic clock, shared with the service on
 Linux; p, v ENU, q body FLU → ENU) is recorded at ``truth_rate_hz`` and written with
 counters and events (arming, modes, failsafe, unplugging) when the vehicle stops.
@@ -61,6 +68,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from estimator import AttitudeSample, GnssFix, ImuSample, MagSample
 from links import MagDecoderConfig, encode_gnss_epoch, encode_mag_line, px4_custom_mode
+from links.fc_decoder import load_signing_key
 from links.frames import enu_to_ned, q_enu_flu_to_ned_frd
 from links.mag import AXES
 
@@ -106,6 +114,9 @@ class VirtualVehicleConfig:
     companion must configure the same axes to read it.
     ``truth_out``: .npz written at stop (with a .json of counters and events beside it);
     ``status_out``: JSON with ports and pty paths written once the vehicle is up.
+    ``signing_key_file``: enforce MAVLink 2 signing with this key (module docstring; the
+    file as for ``links.FcLinkConfig.signing_key_file``: 32 raw bytes or 64 hex digits,
+    readable by the owner only, else the vehicle refuses to start).
     """
 
     companion: MavlinkPortConfig = field(default_factory=MavlinkPortConfig)
@@ -140,6 +151,7 @@ class VirtualVehicleConfig:
     # loses nothing and costs half the CPU of 1 ms.
     step_s: float = field(default=0.0025, metadata={"range": (0.0002, 0.02), "unit": "s"})
     faults: tuple[DeviceFault, ...] = ()
+    signing_key_file: str | None = None
 
     def __post_init__(self) -> None:
         MagDecoderConfig(axes=self.mag_axes)  # validates the axes
@@ -171,6 +183,8 @@ class VirtualVehicle:
         self.sim_config = sim_config
         self.config = config
         self._clock = clock
+        # A key that cannot be used stops the start here, before anything is opened.
+        key = None if config.signing_key_file is None else load_signing_key(config.signing_key_file)
         # Load the JIT kernels now, not in the first real-time second.
         SimVehicle(sim_config, hovering=True, position=(0.0, 0.0, 1.0)).advance(0.01)
         self.sim = SimVehicle(sim_config, seed=config.seed, position=config.start_position, yaw=config.start_yaw,
@@ -186,9 +200,15 @@ class VirtualVehicle:
         self._links: list[MavlinkInstance] = []
         self._tmpdir: Path | None = None
         self.devices: dict[str, PtyDevice] = {}
+        clock0 = clock()
+
+        def unix_time() -> float:
+            return config.utc_epoch_s + clock() - clock0
+
         try:
-            for name, port in (("companion", config.companion), ("gcs", config.gcs)):
-                self._links.append(MavlinkInstance(name, port, config.system_id, config.component_id))
+            for link_id, (name, port) in enumerate((("companion", config.companion), ("gcs", config.gcs))):
+                self._links.append(MavlinkInstance(name, port, config.system_id, config.component_id,
+                                                   signing_key=key, link_id=link_id, unix_time=unix_time))
             for name, path in (("gnss", config.gnss_pty), ("mag", config.mag_pty)):
                 if path is None:
                     if self._tmpdir is None:
@@ -275,6 +295,7 @@ class VirtualVehicle:
             "pty_slaves": {name: d.slave_name for name, d in self.devices.items()},
             "system_id": self.config.system_id,
             "component_id": self.config.component_id,
+            "signing": any(link.signing for link in self._links),
             "counters": self.counters,
             "links": {link.name: dict(link.counters) for link in self._links},
             "devices": {name: dict(d.counters) for name, d in self.devices.items()},
@@ -990,6 +1011,8 @@ def add_vehicle_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--truth-out", default=None, metavar="FILE.npz", help="truth log written at stop")
     parser.add_argument("--status-out", default=None, metavar="FILE.json", help="ports and ptys, written at start")
     parser.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    parser.add_argument("--signing-key-file", default=None, metavar="FILE",
+                        help="enforce MAVLink 2 signing with this key (32 raw bytes or 64 hex digits, mode 600)")
 
 
 def config_from_args(args: argparse.Namespace,
@@ -1003,7 +1026,7 @@ def config_from_args(args: argparse.Namespace,
         "companion": port(base.companion, args.companion_port, args.companion_local_port),
         "gcs": port(base.gcs, args.gcs_port, args.gcs_local_port),
     }
-    for key in ("gnss_pty", "mag_pty", "seed", "truth_out", "status_out"):
+    for key in ("gnss_pty", "mag_pty", "seed", "truth_out", "status_out", "signing_key_file"):
         value = getattr(args, key)
         if value is not None:
             changes[key] = value

@@ -9,15 +9,28 @@ remote port until a peer speaks, then replies to that peer's address. ``MavlinkI
 does the same. Messages due in one loop iteration are packed into datagrams of at most
 ``MAX_DATAGRAM`` bytes (PX4 batches up to the MTU as well): one ``sendto`` per datagram
 instead of one per message.
+
+Signing (a key given): like PX4 with signing enforced, the instance signs everything it
+sends (link id = instance number) and hands on only messages correctly signed with the key
+(``links``' ``SigningVerifier``: signature, then a timestamp newer than the stream's last),
+plus the few PX4 accepts unsigned (RADIO_STATUS, ADSB_VEHICLE, COLLISION); the others are
+counted by reason (``rx_unsigned``, ``rx_bad_signature``, ``rx_replayed``,
+``rx_too_many_streams``) and dropped. Only a datagram with a verified message moves the
+peer address, so nobody without the key can redirect the telemetry either.
 """
 from __future__ import annotations
 
 import math
 import socket
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import IntEnum
 
 from pymavlink.dialects.v20 import common as mavlink
+
+from links.fc_decoder import (
+    PX4_UNSIGNED_ALLOWED, SigningVerifier, advance_signing, enable_signing, signing_timestamp,
+)
 
 MAX_DATAGRAM = 1400
 """Bytes per datagram: below an Ethernet MTU, and within MAVSDK's 2 KiB receive buffer."""
@@ -113,13 +126,28 @@ class _Stream:
 
 class MavlinkInstance:
     """A PX4-like MAVLink instance on UDP: stream table, packing with its own sequence
-    numbers, batched sending, non-blocking receive. Used by one thread."""
+    numbers, batched sending, non-blocking receive. Used by one thread.
 
-    def __init__(self, name: str, config: MavlinkPortConfig, system_id: int, component_id: int) -> None:
+    ``signing_key``: enforce and use MAVLink 2 signing (module docstring) as link
+    ``link_id``; ``unix_time``: the vehicle's UNIX time (s), for the signing timestamps."""
+
+    def __init__(self, name: str, config: MavlinkPortConfig, system_id: int, component_id: int,
+                 signing_key: bytes | None = None, link_id: int = 0,
+                 unix_time: Callable[[], float] | None = None) -> None:
         self.name = name
         self.config = config
         self.mav = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
-        self.mav.robust_parsing = True
+        # Parsing on its own object: pymavlink would check signatures itself if the packing
+        # object's key were on the parser (in an order a forged frame can exploit).
+        self._parser = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        self._parser.robust_parsing = True
+        self._unix_time = unix_time
+        self._verifier = None
+        if signing_key is not None:
+            if unix_time is None:
+                raise ValueError("signing needs the vehicle's UNIX time")
+            enable_signing(self.mav, signing_key, link_id)
+            self._verifier = SigningVerifier(signing_key, signing_timestamp(unix_time()))
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
         self.sock.bind((config.bind_host, config.local_port))
@@ -132,9 +160,13 @@ class MavlinkInstance:
             self.set_interval(msg_id, 0)
         self._out = bytearray()
         self.counters: dict[str, int] = {
-            "rx_datagrams": 0, "rx_messages": 0, "rx_bad": 0, "tx_messages": 0, "tx_datagrams": 0, "tx_bytes": 0,
-            "tx_errors": 0,
+            "rx_datagrams": 0, "rx_messages": 0, "rx_bad": 0, **{f"rx_{r}": 0 for r in SigningVerifier.REASONS},
+            "tx_messages": 0, "tx_datagrams": 0, "tx_bytes": 0, "tx_errors": 0,
         }
+
+    @property
+    def signing(self) -> bool:
+        return self._verifier is not None
 
     def default_rate(self, msg_id: int) -> float:
         return STREAM_PROFILES[self.config.profile].get(msg_id, 0.0)
@@ -180,6 +212,8 @@ class MavlinkInstance:
     def queue(self, msg: mavlink.MAVLink_message) -> None:
         """Pack ``msg`` with this link's sequence number; sent at the next ``flush`` (or
         now, if the datagram is full)."""
+        if self._verifier is not None:
+            advance_signing(self.mav, signing_timestamp(self._unix_time()), self._verifier.timestamp)
         data = msg.pack(self.mav)
         self.mav.seq = (self.mav.seq + 1) % 256
         if len(self._out) + len(data) > MAX_DATAGRAM:
@@ -201,7 +235,8 @@ class MavlinkInstance:
         self._out.clear()
 
     def receive(self) -> list[mavlink.MAVLink_message]:
-        """Every message that arrived since the last call; bad bytes are counted, dropped."""
+        """Every message that arrived since the last call; bad bytes, and with signing
+        unsigned or wrongly signed messages, are counted and dropped."""
         out: list[mavlink.MAVLink_message] = []
         while True:
             try:
@@ -213,14 +248,23 @@ class MavlinkInstance:
                 self.counters["tx_errors"] += 1
                 continue
             self.counters["rx_datagrams"] += 1
-            self.remote = addr
-            self.peer_seen = True
-            for msg in self.mav.parse_buffer(data) or ():
+            verified = self._verifier is None
+            for msg in self._parser.parse_buffer(data) or ():
                 if isinstance(msg, mavlink.MAVLink_bad_data):
                     self.counters["rx_bad"] += 1
-                else:
-                    self.counters["rx_messages"] += 1
-                    out.append(msg)
+                    continue
+                if self._verifier is not None:
+                    reason = self._verifier.check(msg.get_msgbuf())
+                    if reason is None:
+                        verified = True
+                    elif not (reason == "unsigned" and msg.get_msgId() in PX4_UNSIGNED_ALLOWED):
+                        self.counters[f"rx_{reason}"] += 1
+                        continue
+                self.counters["rx_messages"] += 1
+                out.append(msg)
+            if verified:
+                self.remote = addr
+                self.peer_seen = True
 
     def close(self) -> None:
         self.sock.close()
