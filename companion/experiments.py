@@ -20,16 +20,21 @@ from offboard import (
 )
 from offboard.thrust_model import ThrustModel, identify_thrust
 from sitl import ImuConfig, SimConfig, calibration_dance, heading_errors, lockstep_speed, thrust_identification_flight
-from sitl.lockstep import LockstepConfig, flight_metrics, fly
+from sitl.faults import FaultConfig, FaultInjector, fault_metrics, parse_fault
+from sitl.lockstep import CompanionView, LockstepConfig, flight_metrics, fly
 
 from .config import CONFIG_DIR, apply_overrides, build, load_toml, merge
+from .flight import FailsafeConfig, Observation, check_flight
 
 DEFAULT_FILES = ("vehicle.toml", "sitl.toml", "estimator.toml", "controller.toml")
+# The service's file, of which experiments take the failsafe rules' settings only.
+SERVICE_FILE = "companion.toml"
 
 
 @dataclass(frozen=True)
 class ExperimentSettings:
-    """Everything a lockstep experiment is built from; one TOML table per field."""
+    """Everything a lockstep experiment is built from; one TOML table per field.
+    ``failsafe`` defaults to the service's ``[failsafe]`` (``config/companion.toml``)."""
 
     vehicle: VehicleParams = field(default_factory=VehicleParams)
     thrust: ThrustModel = field(default_factory=ThrustModel)
@@ -38,19 +43,24 @@ class ExperimentSettings:
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     geometric: GeometricConfig = field(default_factory=GeometricConfig)
     mpc: MpcConfig = field(default_factory=MpcConfig)
+    failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
+    faults: FaultConfig = field(default_factory=FaultConfig)
 
 
 def load_settings(
     extra: list[Path] = (), sim_overrides: list[str] = (), overrides: list[str] = (), world_overrides: list[str] = ()
 ) -> ExperimentSettings:
-    """Defaults from ``config/`` merged with ``extra`` files, then ``--noise`` overrides
+    """Defaults from ``config/`` (and the service's ``[failsafe]`` table) merged with
+    ``extra`` files, then ``--noise`` overrides
     (keys relative to ``[sim]``) and general overrides (dotted from the top).
 
     The simulator flies the configured airframe, changed by ``world_overrides`` (keys of
     ``[vehicle]``) only on the simulated side: that is how model error is injected.
     Each file is validated on its own first, so an error names the file it is in.
     """
-    table: dict = {}
+    service = CONFIG_DIR / SERVICE_FILE
+    table: dict = {"failsafe": load_toml(service).get("failsafe", {})}
+    build(ExperimentSettings, table, str(service))
     for path in [CONFIG_DIR / name for name in DEFAULT_FILES] + list(extra):
         t = load_toml(path)
         build(ExperimentSettings, t, str(path))
@@ -129,11 +139,31 @@ def make_pilot(controller: str, settings: ExperimentSettings, with_estimator: bo
                  PilotConfig(solve_budget_ms=None, fallback=settings.geometric))
 
 
-def _fly(traj, settings: ExperimentSettings, controller: str, state_source: str, with_estimator: bool, seed: int):
+class FailsafeSupervisor:
+    """The service's in-flight failsafe rules (``companion.flight.check_flight``) as a
+    lockstep supervisor, with the degraded-fix timer they keep between ticks."""
+
+    def __init__(self, config: FailsafeConfig) -> None:
+        self.config = config
+        self._degraded_since: float | None = None
+
+    def __call__(self, view: CompanionView) -> tuple[str, str] | None:
+        o = Observation(t=view.t, fc_connected=view.fc_connected, fc_armed=view.fc_armed,
+                        fc_offboard=view.fc_offboard, last_imu_t=view.last_imu_t, last_gnss_t=view.last_gnss_t,
+                        gnss_fix=view.gnss_fix, mag_seen=True, state=view.state,
+                        consecutive_fallbacks=view.consecutive_fallbacks)
+        failure, self._degraded_since = check_flight(o, self.config, view.reference_position, self._degraded_since)
+        return failure
+
+
+def _fly(traj, settings: ExperimentSettings, controller: str, state_source: str, with_estimator: bool, seed: int,
+         faults: FaultInjector | None = None):
+    """One lockstep flight; with ``faults``, under the service's failsafe rules."""
     return fly(
         traj, settings.sim, make_pilot(controller, settings, with_estimator),
         estimator_latency=_estimator_latency(settings), state_source=state_source,
-        seed=seed, config=settings.lockstep,
+        seed=seed, config=settings.lockstep, faults=faults,
+        supervisor=FailsafeSupervisor(settings.failsafe) if faults is not None else None,
     )
 
 
@@ -144,14 +174,31 @@ def _plot(args, log, traj, estimation: bool, tracking: bool) -> None:
         write_plots(log, traj, args.plot, estimation=estimation, tracking=tracking)
 
 
+def fly_experiment(traj, settings: ExperimentSettings, controller: str, state_source: str, seed: int,
+                   fault_specs: tuple[str, ...] | list[str] = ()):
+    """One closed-loop flight: ``(metrics, FlightLog)``. With ``fault_specs``
+    (``KIND@T[:DURATION][=MAGNITUDE]``, see ``sitl.faults``; a bad one is a ValueError
+    before anything flies) the flight runs under the service's failsafe rules
+    and the metrics add ``faults``, ``failsafe_events``, ``fc_final_mode`` and the
+    ``fault_<i>_*`` keys."""
+    faults = tuple(parse_fault(spec, settings.faults) for spec in fault_specs)
+    injector = FaultInjector(faults, settings.faults, seed, settings.sim.gnss.frame) if faults else None
+    log = _fly(traj, settings, controller, state_source, with_estimator=state_source == "ekf", seed=seed,
+               faults=injector)
+    result = flight_metrics(log, traj)
+    result["estimator_health"] = log.estimator_health
+    if injector is not None:
+        result.update(fault_metrics(log, traj, faults, injector, settings.faults))
+    return result, log
+
+
 def run_fly(args) -> tuple[dict, dict | None]:
+    """Thesis 5.5, closed loop, with ``--fault`` as in ``fly_experiment``."""
     settings = _settings_for(args)
     traj = load_trajectory(args.trajectory, args.mode)
     ekf = args.state == "ekf"
-    log = _fly(traj, settings, args.controller, args.state, with_estimator=ekf, seed=args.seed)
+    result, log = fly_experiment(traj, settings, args.controller, args.state, args.seed, args.fault)
     _plot(args, log, traj, estimation=ekf, tracking=True)
-    result = flight_metrics(log, traj)
-    result["estimator_health"] = log.estimator_health
     benchmark = None
     if args.compare and ekf:
         benchmark = flight_metrics(_fly(traj, settings, args.controller, "truth", False, args.seed), traj)
@@ -161,6 +208,8 @@ def run_fly(args) -> tuple[dict, dict | None]:
 
 def run_estimate(args) -> dict:
     """Thesis 5.4: the geometric baseline flies on truth; the estimator runs alongside."""
+    if args.fault:
+        raise ValueError("--fault is for companion fly (closed loop under the service's failsafe rules)")
     settings = _settings_for(args)
     traj = load_trajectory(args.trajectory, args.mode)
     log = _fly(traj, settings, "geometric", "truth", with_estimator=True, seed=args.seed)
