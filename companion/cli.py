@@ -53,7 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--compare", action="store_true", help="with --delay: also run it uncompensated and report both")
 
     p = sub.add_parser("calibrate-mag", help="magnetometer hard/soft-iron calibration (TOML for --config)")
-    p.add_argument("--simulate", action="store_true", help="fit a simulated calibration dance (the only input so far)")
+    p.add_argument("--simulate", action="store_true", help="fit a simulated calibration dance")
+    p.add_argument("--recording", type=Path, default=None, metavar="FILE.mcap",
+                   help="fit the magnetometer samples of a recorded calibration dance")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--duration", type=float, default=120.0, help="length of the dance (s)")
     p.add_argument("--min-coverage", type=float, default=0.8, help="share of directions the dance must visit")
@@ -215,7 +217,8 @@ def _print_calibration(result: dict, toml: str, args, keys: tuple[str, ...]) -> 
         return
     print(toml, end="")
     for k in keys:
-        print(f"# {k:36s}{result[k]:.4g}")
+        if k in result:
+            print(f"# {k:36s}{result[k]:.4g}")
     if args.out is not None:
         print(f"# written {args.out}")
 

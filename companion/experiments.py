@@ -230,25 +230,51 @@ def run_estimate(args) -> dict:
     return out
 
 
+def recorded_mag_fields(path: Path) -> np.ndarray:
+    """Every magnetometer sample (N, 3) body frame in a recording, decoded again with the
+    recorded configuration's decoder (axis mapping and scale applied, no calibration)."""
+    from links import MagDecoder
+
+    from .recording import RawRecord, read_recording, recording_metadata
+    from .service import settings_from_table
+
+    meta = recording_metadata(path)
+    if "config" not in meta:
+        raise ValueError(f"{path}: no service configuration in this recording")
+    decoder = MagDecoder(settings_from_table(meta["config"], f"{path} (recorded configuration)").links.mag.decoder)
+    fields = [m.field for r in read_recording(path) if isinstance(r, RawRecord) and r.link == "mag"
+              for m in decoder.decode(r.t, r.data)]
+    return np.array(fields).reshape(-1, 3)
+
+
 def run_calibrate_mag(args) -> tuple[dict, str]:
-    """Simulated calibration dance with the ``[sim.mag]`` distortion (``--noise``/``--config``),
-    the ellipsoid fit, its quality; returns the JSON result and the TOML table to store.
-    ``mag_heading_rmse_deg_*``: heading error of the noise-free distorted sensor through a
-    level turn, raw and calibrated."""
-    if not args.simulate:
-        raise ValueError("calibrate-mag: no recording format exists yet; use --simulate")
+    """Hard/soft-iron fit of a calibration dance — simulated with the ``[sim.mag]``
+    distortion (``--simulate``, ``--noise``/``--config``) or flown and recorded
+    (``--recording``) — its quality; returns the JSON result and the TOML table to store.
+    ``mag_heading_rmse_deg_*`` (simulated only): heading error of the noise-free distorted
+    sensor through a level turn, raw and calibrated."""
+    if args.simulate == (args.recording is not None):
+        raise ValueError("calibrate-mag: give --simulate or --recording FILE")
     t0 = time.perf_counter()
-    mag = load_settings(args.config, args.noise).sim.mag
-    samples = calibration_dance(mag, seed=args.seed, duration_s=args.duration)
-    cal = fit_ellipsoid(np.array([s.field for s in samples]), min_coverage=args.min_coverage)
-    rms_deg = lambda c: float(np.degrees(np.sqrt(np.mean(heading_errors(mag, c) ** 2))))
-    result = {
-        "mag_offset": cal.offset.tolist(), "mag_matrix": cal.matrix.tolist(), "mag_samples": len(samples),
-        "mag_residual_rms": cal.residual_rms, "mag_coverage": cal.coverage,
-        "mag_heading_rmse_deg_uncalibrated": rms_deg(MagCalibration()),
-        "mag_heading_rmse_deg_calibrated": rms_deg(cal),
-        "wall_s": time.perf_counter() - t0,
-    }
+    if args.recording is not None:
+        fields = recorded_mag_fields(args.recording)
+        if len(fields) < 20:
+            raise ValueError(f"{args.recording}: {len(fields)} magnetometer samples, too few to calibrate")
+        cal = fit_ellipsoid(fields, min_coverage=args.min_coverage)
+        result = {"mag_offset": cal.offset.tolist(), "mag_matrix": cal.matrix.tolist(), "mag_samples": len(fields),
+                  "mag_residual_rms": cal.residual_rms, "mag_coverage": cal.coverage}
+    else:
+        mag = load_settings(args.config, args.noise).sim.mag
+        samples = calibration_dance(mag, seed=args.seed, duration_s=args.duration)
+        cal = fit_ellipsoid(np.array([s.field for s in samples]), min_coverage=args.min_coverage)
+        rms_deg = lambda c: float(np.degrees(np.sqrt(np.mean(heading_errors(mag, c) ** 2))))
+        result = {
+            "mag_offset": cal.offset.tolist(), "mag_matrix": cal.matrix.tolist(), "mag_samples": len(samples),
+            "mag_residual_rms": cal.residual_rms, "mag_coverage": cal.coverage,
+            "mag_heading_rmse_deg_uncalibrated": rms_deg(MagCalibration()),
+            "mag_heading_rmse_deg_calibrated": rms_deg(cal),
+        }
+    result["wall_s"] = time.perf_counter() - t0
     rows = ", ".join(f"[{', '.join(f'{v:.9g}' for v in row)}]" for row in cal.matrix)
     toml = (
         "# companion calibrate-mag: hard/soft iron, calibrated = matrix @ (raw - offset)\n"
