@@ -1,4 +1,8 @@
 """The simulated world: rigid-body quadrotor, PX4-like flight controller, sensor models, virtual vehicle."""
+from ._kernel_cache import drop_stale_kernels
+
+drop_stale_kernels()
+
 from .fc import FcConfig, FcMode, FlightController
 from .sensors import (
     AttitudeConfig, AttitudeSensor, GnssConfig, GnssSensor, ImuConfig, ImuSensor, MagConfig, MagSensor,
