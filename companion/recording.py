@@ -86,10 +86,10 @@ from mcap.writer import MCAP0_MAGIC as _MAGIC
 from mcap.writer import CompressionType, Writer
 
 from estimator import AttitudeSample, GnssFix, ImuSample, MagSample, NavState
+from offboard import PilotCommand
 
 if TYPE_CHECKING:
     from links import Chunk, Decoder
-    from offboard import PilotCommand
 
 log = logging.getLogger("companion.recording")
 
@@ -548,17 +548,8 @@ class EstimateRecord:
     covariance: np.ndarray | None
 
 
-@dataclass(frozen=True, slots=True)
-class SetpointRecord:
-    """A recorded setpoint (the :class:`~offboard.PilotCommand` fields)."""
-
-    t: float
-    body_rates: np.ndarray
-    thrust_normalized: float
-    angular_accel: np.ndarray
-    thrust: float
-    source: str
-    solve_ms: float
+SetpointRecord = PilotCommand
+"""A recorded setpoint is the :class:`~offboard.PilotCommand` that was sent."""
 
 
 @dataclass(frozen=True, slots=True)

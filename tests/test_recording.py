@@ -243,7 +243,7 @@ def test_close_flushes_everything(flight):
     kinds = Counter(type(r).__name__ for r in reader)
     assert reader.complete and not reader.truncated
     assert kinds == {"RawRecord": sum(flight.chunks.values()), "EstimateRecord": flight.estimates,
-                     "SetpointRecord": flight.setpoints, "EventRecord": sum(flight.events.values())}
+                     "PilotCommand": flight.setpoints, "EventRecord": sum(flight.events.values())}
     # a standard MCAP reader agrees (summary statistics, indexed reading)
     with flight.path.open("rb") as f:
         summary = make_reader(f).get_summary()
