@@ -484,8 +484,8 @@ def test_framer_and_decoder_take_any_bytes_at_any_chunking(data, chunk_seed, max
 def test_framer_work_is_linear_in_the_input(kind):
     """No hang: the buffer never holds more than one bounded run, and 1 MB of garbage goes
     through faster than any serial line delivers it (measured 60-180 MB/s for random bytes
-    or printable text and 0.9 MB/s for the worst case, a flood of ``$`` (256 kB of it
-    here), on this machine; 921600 Bd is 0.09 MB/s)."""
+    or printable text and 0.45-0.9 MB/s for the worst case, a flood of ``$`` (256 kB of it
+    here), on this loaded machine; 921600 Bd is 0.09 MB/s)."""
     rng = random.Random(kind)
     data = b""
     while len(data) < (1 << 18 if kind == "dollar_flood" else 1 << 20):
