@@ -56,15 +56,16 @@ def load_settings(
 
     The simulator flies the configured airframe, changed by ``world_overrides`` (keys of
     ``[vehicle]``) only on the simulated side: that is how model error is injected.
-    Each file is validated on its own first, so an error names the file it is in.
+    The table is validated after each file is merged in, so an error names the file that made it invalid.
     """
     service = CONFIG_DIR / SERVICE_FILE
     table: dict = {"failsafe": load_toml(service).get("failsafe", {})}
     build(ExperimentSettings, table, str(service))
     for path in [CONFIG_DIR / name for name in DEFAULT_FILES] + list(extra):
         t = load_toml(path)
-        build(ExperimentSettings, t, str(path))
+        # Merged first, then checked: an error names the file that made the table invalid.
         table = merge(table, t)
+        build(ExperimentSettings, table, str(path))
     if sim_overrides:
         table["sim"] = apply_overrides(table.get("sim", {}), sim_overrides)
         build(ExperimentSettings, table, "--noise")

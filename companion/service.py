@@ -122,7 +122,7 @@ class ServiceSettings:
 def load_service_settings(extra: list[Path] = (), overrides: list[str] = ()) -> tuple[ServiceSettings, dict]:
     """Defaults from ``config/`` merged with ``extra`` files and ``a.b=VALUE`` overrides;
     also the merged table (the effective configuration, for status queries and recordings).
-    Each file is validated on its own first, so an error names the file it is in."""
+    The table is validated after each file is merged in, so an error names the file that made it invalid."""
     table: dict = {}
     for path in [CONFIG_DIR / name for name in SERVICE_FILES] + [Path(p) for p in extra]:
         t = load_toml(path)
@@ -133,8 +133,9 @@ def load_service_settings(extra: list[Path] = (), overrides: list[str] = ()) -> 
                 tel["session"] = resolve_session_files(tel["session"], path.parent, "telemetry.session")
             except ValueError as e:
                 raise ConfigError(f"{path}: {e}") from None
-        build(ServiceSettings, t, str(path))
+        # Merged first, then checked: an error names the file that made the table invalid.
         table = merge(table, t)
+        build(ServiceSettings, table, str(path))
     table = apply_overrides(table, overrides)
     return settings_from_table(table), table
 

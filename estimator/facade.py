@@ -25,7 +25,7 @@ from .fusion import attitude, gnss, mag, velocity
 from .history import DelayCompensatedFilter
 from .magcal import MagCalibration
 from .measurements import AttitudeSample, GnssFix, ImuSample, MagSample, NavState
-from .presets import preset
+from .presets import PRESETS, preset
 
 KINDS = ("gnss", "gnss_velocity", "mag", "attitude")
 
@@ -43,7 +43,7 @@ class EstimatorConfig:
     the same information many times.
     """
 
-    preset: str = "default"
+    preset: str = field(default="default", metadata={"choices": tuple(PRESETS)})
     noise: NoiseParams | None = None
     imu_rate_hz: float = field(default=400.0, metadata={"range": (10.0, 10000.0)})
     gnss_latency_s: float = field(default=0.0, metadata={"range": (0.0, 2.0)})
