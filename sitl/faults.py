@@ -26,8 +26,10 @@ by about σ at the transition and back to the RTK solution at the end, as a rece
 
 ``fc_clock_jump`` goes through the same ``links.FcClock`` the service's FC decoder uses
 (``map_fc_clock``): a forward step lowers the offset and resets the map, a backward step
-beyond its tolerance is a reboot and resets it too. ``map_fc_clock = false`` hands the
-stepped stamps to the estimator unmapped, to show what the map is for.
+beyond its tolerance is a reboot and resets it too; a backward step inside the tolerance
+(``FcClockConfig.backward_tolerance_s``) is followed only once the map's window has passed,
+so for ``window_s`` the IMU and attitude stamps are late by the step. ``map_fc_clock =
+false`` hands the stepped stamps to the estimator unmapped, to show what the map is for.
 
 ``fault_metrics`` scores each fault: RMSE during and after, the largest errors, and its
 outcome — what the vehicle did (``hold``, ``land``), or, without a failsafe, ``continue``
@@ -194,11 +196,12 @@ class FaultInjector:
             if f.kind == kind and f.active(tau):
                 yield i, f
 
-    def _hit(self, t: float, kind: str) -> bool:
-        hit = False
-        for i, _ in self._active(t, kind):
+    def _hit(self, t: float, kind: str) -> list[Fault]:
+        """Faults of ``kind`` active at process time ``t``, each counted as having hit."""
+        hit = []
+        for i, f in self._active(t, kind):
             self.affected[i] += 1
-            hit = True
+            hit.append(f)
         return hit
 
     def fc_link_up(self, t: float) -> bool:
@@ -207,11 +210,11 @@ class FaultInjector:
 
     def setpoint_lost(self, t: float) -> bool:
         """A setpoint sent at ``t`` is lost (counted on the link-loss fault)."""
-        return self._hit(t, "fc_link_loss")
+        return bool(self._hit(t, "fc_link_loss"))
 
     def solver_fails(self, t: float) -> bool:
         """The tick at ``t`` must fail its solve (counted)."""
-        return self._hit(t, "solver_failure")
+        return bool(self._hit(t, "solver_failure"))
 
     def deliver(self, arrival: float, m, stamp: float):
         """What the companion gets of measurement ``m`` (sensor time of validity ``m.t``),
@@ -232,9 +235,9 @@ class FaultInjector:
         if isinstance(m, MagSample):
             if self._hit(m.t, "mag_loss"):
                 return None
-            extra = sum((f.magnitude for i, f in self._active(m.t, "mag_interference")), 0.0)
-            if self._hit(m.t, "mag_interference"):
-                m = dataclasses.replace(m, field=m.field + np.array([extra, 0.0, 0.0]))
+            hit = self._hit(m.t, "mag_interference")
+            if hit:
+                m = dataclasses.replace(m, field=m.field + np.array([sum(f.magnitude for f in hit), 0.0, 0.0]))
             return stamp, m
         return stamp, m
 
@@ -242,13 +245,10 @@ class FaultInjector:
         """The link's stamp of an FC message whose FC clock may have stepped: the FC stamps
         ``m.t`` plus the active steps; the service maps that with ``FcClock`` (then
         subtracts the configured latency, ``arrival - stamp``)."""
-        step = sum((f.magnitude for _, f in self._active(m.t, "fc_clock_jump")), 0.0)
-        if step:
-            self._hit(m.t, "fc_clock_jump")
-        fc_time = m.t + step
+        step = sum(f.magnitude for f in self._hit(m.t, "fc_clock_jump"))
         if self._clock is None:
             return stamp + step
-        return self._clock.update(arrival, fc_time) - (arrival - stamp)
+        return self._clock.update(arrival, m.t + step) - (arrival - stamp)
 
     def _gnss(self, fix: GnssFix) -> GnssFix:
         position, sigma, quality = fix.position, fix.sigma, fix.fix_quality
