@@ -377,7 +377,7 @@ def directory(tmp_path_factory) -> Path:
     return d
 
 
-@fast(120)
+@fast(80)
 @given(seed=st.integers(0, 2**32 - 1), mode=st.sampled_from(CORRUPTIONS), compression=st.sampled_from(COMPRESSIONS))
 def test_corrupted_recordings_read_up_to_the_damage(directory, seed, mode, compression):
     corrupted_case(directory, seed, mode, compression)
