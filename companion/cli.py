@@ -26,7 +26,9 @@ def _experiment_args(p: argparse.ArgumentParser) -> None:
                    help="configure the estimator's IMU noise from the simulated IMU (after --noise)")
     p.add_argument("--preset", default=None, help="estimator noise preset (see estimator.presets)")
     p.add_argument("--config", action="append", default=[], type=Path, help="extra TOML merged over the defaults")
-    p.add_argument("--fault", action="append", default=[], metavar="KIND@T[:DURATION]")
+    p.add_argument("--fault", action="append", default=[], metavar="KIND@T[:DURATION][=MAGNITUDE]",
+                   help="fly: fault at trajectory time T s under the service's failsafe rules, repeatable, "
+                        "e.g. gps_loss@3:1 (kinds and defaults: sitl/faults.py)")
     p.add_argument("--plot", type=Path, default=None, metavar="DIR", help="write PNG plots here")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
@@ -205,6 +207,13 @@ def _print_result(result: dict, args, title: str, prefixes: list[str], benchmark
         if key in result and result[key] is not None:
             v = result[key]
             print(f"{key:28s}{v:.3f}" if isinstance(v, float) else f"{key:28s}{v}")
+    for i, f in enumerate(result.get("faults", [])):
+        span = "permanent" if f["duration"] is None else f"{f['duration']:g} s"
+        rmse = [result[f"fault_{i}_tracking_position_rmse_m_{w}"] for w in ("during", "after")]
+        print(f"fault {i} {f['kind']}@{f['t']:g} ({span}): {result[f'fault_{i}_outcome']}, tracking RMSE during "
+              + " / after ".join("-" if r is None else f"{r:.3f} m" for r in rmse))
+    for e in result.get("failsafe_events", []):
+        print(f"  {e['t']:7.2f} s  {e['source']:9s} {e['action']:8s} {e['reason']}")
 
 
 def _print_calibration(result: dict, toml: str, args, keys: tuple[str, ...]) -> None:

@@ -85,7 +85,7 @@ class MissionConfig:
 @dataclass(frozen=True)
 class FailsafeConfig:
     imu_timeout_s: float = field(default=0.1, metadata={"range": (0.005, 2.0), "unit": "s"})
-    gnss_timeout_s: float = field(default=1.0, metadata={"range": (0.1, 10.0), "unit": "s"})
+    gnss_timeout_s: float = field(default=1.5, metadata={"range": (0.1, 10.0), "unit": "s"})
     # In flight RTK may degrade to float (R follows the receiver's σ); below this it holds.
     min_flight_fix: str = field(default="rtk_float", metadata={"choices": tuple(FIX_RANK)})
     degraded_fix_s: float = field(default=1.0, metadata={"range": (0.0, 30.0), "unit": "s"})

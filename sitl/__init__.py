@@ -4,6 +4,7 @@ from ._kernel_cache import drop_stale_kernels
 drop_stale_kernels()
 
 from .fc import FcConfig, FcMode, FlightController
+from .faults import FAULT_KINDS, Fault, FaultConfig, FaultInjector, fault_metrics, parse_fault
 from .sensors import (
     AttitudeConfig, AttitudeSensor, GnssConfig, GnssSensor, ImuConfig, ImuSensor, MagConfig, MagSensor,
 )
@@ -15,6 +16,7 @@ from .virtual_mavlink import MavlinkPortConfig, Px4AutoMode, Px4MainMode
 
 __all__ = [
     "FcConfig", "FcMode", "FlightController",
+    "FAULT_KINDS", "Fault", "FaultConfig", "FaultInjector", "fault_metrics", "parse_fault",
     "AttitudeConfig", "AttitudeSensor", "GnssConfig", "GnssSensor", "ImuConfig", "ImuSensor",
     "MagConfig", "MagSensor",
     "calibration_dance", "heading_errors", "thrust_identification_flight",

@@ -39,7 +39,7 @@ import numpy as np
 from estimator import AttitudeSample, GnssFix, ImuSample, MagSample, NavState
 from estimator import quaternion as quat
 from links import FcLinkConfig
-from offboard import Trajectory
+from offboard import PositionTable, Trajectory
 from offboard.pilot import Pilot
 from offboard.stats import trajectory_statistics
 
@@ -241,6 +241,7 @@ def fly(
     link_up_t, seen_armed, seen_mode = 0.0, fc.armed, fc.mode
     fallbacks = 0
     stopped = False  # the supervisor has failed safe: no setpoint is sent again
+    reference = PositionTable(trajectory) if supervisor is not None else None
     control_end: float | None = None
     fc_before = (fc.armed, fc.failsafe)
     t_start: float | None = None
@@ -298,7 +299,7 @@ def fly(
                 t=t, fc_connected=t - link_up_t <= _FC_LINK.heartbeat_timeout_s, fc_armed=seen_armed,
                 fc_offboard=seen_mode == FcMode.OFFBOARD, last_imu_t=last_imu, last_gnss_t=last_gnss,
                 gnss_fix=last_fix, state=state, consecutive_fallbacks=fallbacks,
-                reference_position=trajectory.sample(min(tau, trajectory.duration)).p[0]))
+                reference_position=reference(tau)))
             if decision is not None:
                 action, reason = decision
                 stopped = True

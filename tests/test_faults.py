@@ -249,12 +249,11 @@ def test_rtk_float_is_flown_with_r_following_the_receiver(settings):
     assert _est_error_max(log, 4.6, 7.0) < 0.05
 
 
-def test_gps_loss_of_a_second_holds_when_gnss_goes_stale(hover, settings):
-    m, log = _fly(hover, settings, "gps_loss@2:1")
-    # 1 s without fixes is 1.2 s between the last fix before and the first after at 5 Hz:
-    # the 1 s timeout runs out from the last fix's arrival (0.2-0.4 s after T).
+def test_gps_loss_longer_than_the_timeout_holds_when_gnss_goes_stale(hover, settings):
+    m, log = _fly(hover, settings, "gps_loss@2:2")
+    # The 1.5 s timeout runs out from the last fix's arrival (0.2-0.4 s after T).
     [e] = _companion_events(m)
-    assert (e["action"], e["reason"]) == ("hold", "GNSS stale") and T + 1.2 - 1e-6 <= e["t"] <= T + 1.41
+    assert (e["action"], e["reason"]) == ("hold", "GNSS stale") and T + 1.7 - 1e-6 <= e["t"] <= T + 1.91
     assert m["fault_0_outcome"] == "hold" and m["fc_final_mode"] == "hold" and not m["completed"]
     _never_resumes(log, e["t"])
 
@@ -344,7 +343,7 @@ def test_cli_fly_reports_faults_and_failsafe_events(capsys):
                  "--fault", "gps_loss@1", "--fault", "mag_loss@5", "--json"]) == 0
     d = json.loads(capsys.readouterr().out)
     assert [f["kind"] for f in d["faults"]] == ["gps_loss", "mag_loss"]
-    assert d["failsafe_events"][0] == {"t": pytest.approx(2.21, abs=0.2), "source": "companion",
+    assert d["failsafe_events"][0] == {"t": pytest.approx(2.71, abs=0.2), "source": "companion",
                                        "action": "hold", "reason": "GNSS stale"}
     assert d["fault_0_outcome"] == "hold" and d["fault_1_outcome"] == "preempted"
     for key in ("tracking_position_rmse_m_during", "tracking_position_rmse_m_after", "outcome"):
