@@ -89,6 +89,10 @@ class MpcConfig:
     max_gap: float = field(default=1.0, metadata={"range": (1e-9, 10.0)})
     # Attitude gain of the fallback command used when no usable plan exists.
     fallback_attitude_gain: float = field(default=8.0, metadata={"range": (0.0, 100.0), "unit": "1/s"})
+    # Per-update figures kept (``solve_ms``, ``cpu_ms``, ``iterations``): the newest this many
+    # at least, twice as many at most. A service runs for hours at 100 Hz: one entry per tick
+    # forever grew each float list by 11.5 MB an hour. 10000 = the last 100 s at 100 Hz.
+    timing_window: int = field(default=10000, metadata={"range": (10, 10_000_000)})
     disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
 
 
@@ -151,8 +155,9 @@ class MpcController:
     ``solve_ms``: wall time of every ``update`` (sampling, estimation, solve, fallback) in ms;
     ``cpu_ms``: the CPU time of this thread in it (what the solve costs, without the time
     other processes held the core: on a loaded machine the two differ in the tail);
-    ``iterations``: SQP (or IPOPT) iterations per solve; ``failures``: updates that returned
-    the fallback command (``ok=False``).
+    ``iterations``: SQP (or IPOPT) iterations per solve — each list the newest
+    ``config.timing_window`` entries at least and twice as many at most, oldest first;
+    ``failures``: updates that returned the fallback command (``ok=False``).
     """
 
     name = "mpc"
@@ -318,11 +323,19 @@ class MpcController:
             self.failures += 1
             u0 = self._fallback(t, state if finite else None, ref)
         self._last_thrust = float(u0[0])
-        self.solve_ms.append(1e3 * (time.perf_counter() - start))
-        self.cpu_ms.append(1e3 * (time.thread_time() - cpu_start))
+        self._keep(self.solve_ms, 1e3 * (time.perf_counter() - start))
+        self._keep(self.cpu_ms, 1e3 * (time.thread_time() - cpu_start))
         return RateCommand(t=t, body_rates=u0[1:].copy(), thrust=float(u0[0]), angular_accel=ref.omega_dot[0].copy(), ok=ok)
 
     # ------------------------------------------------------------------ internals
+    def _keep(self, samples: list, value: float) -> None:
+        """Append ``value`` to a per-update list, trimmed back to the newest
+        ``timing_window`` entries once it holds twice as many (amortised O(1) per append)."""
+        samples.append(value)
+        window = self.config.timing_window
+        if len(samples) > 2 * window:
+            del samples[:-window]
+
     def _x0(self, state: NavState, q_ref0: np.ndarray) -> np.ndarray:
         """Measured state with its quaternion in the reference's hemisphere (same rotation)."""
         q = quat.normalize(state.q)
@@ -385,7 +398,7 @@ class MpcController:
         except RuntimeError:
             return None
         stats = self._buffer.stats()
-        self.iterations.append(int(stats.get("iter_count", -1)))
+        self._keep(self.iterations, int(stats.get("iter_count", -1)))
         w = self._res["x"]
         gap = float(np.max(np.abs(self._res["g"]))) if N else 0.0
         usable = stats.get("success", False) or stats.get("return_status") in ("Maximum_Iterations_Exceeded", "Maximum_Iterations")
@@ -450,8 +463,10 @@ def mpc_benchmark(
     """
     seconds = trajectory.duration if seconds is None else seconds
     out: dict[str, float] = {}
+    # Every update of the run in the statistics: the window holds them all.
+    window = max(config.timing_window, int(round(seconds / period)))
     for prefix, cfg in (("mpc", config), ("ipopt", replace(config, solver="ipopt"))):
-        controller = MpcController(params, cfg)
+        controller = MpcController(params, replace(cfg, timing_window=window))
         errors = _model_loop(controller, trajectory, seconds, period)
         out.update(summarize_ms(controller.solve_ms, prefix))
         out.update(summarize_ms(controller.cpu_ms, f"{prefix}_cpu"))
