@@ -289,14 +289,21 @@ class Service:
         return imu
 
     def _drain(self, timeout: float) -> float | None:
-        """Wait up to ``timeout`` for data, then ingest everything queued, in order; the
-        arrival time of the newest IMU sample among it (None if none came)."""
+        """Wait up to ``timeout`` for data, then ingest what is queued, in order, until a
+        tick is due; the arrival time of the newest IMU sample ingested (None if none).
+
+        Data arriving faster than it can be ingested (a flood) keeps the queue from ever
+        emptying: draining it to the end stopped the control loop for as long as the flood
+        lasted. What is left waits for the next drain; what no longer fits the queue is
+        dropped and counted (``queue_dropped``)."""
         imu_arrival = None
         try:
             chunk = self.queue.get(timeout=timeout)
             while True:
                 if self._ingest(chunk):
                     imu_arrival = chunk.t
+                if self.clock() >= self._next_tick:
+                    break
                 chunk = self.queue.get_nowait()
         except queue.Empty:
             pass
@@ -367,6 +374,10 @@ class Service:
     def health(self) -> dict:
         out = {"fc": self.fc.health(), "estimator": self.estimator.health()}
         out.update({name: link.health() for name, link in self.serial.items()})
+        if self.recorder is not None:
+            # Its queue never drops: "behind" (above the high-water mark) is how a writer
+            # that cannot keep up shows before memory does.
+            out["recorder"] = self.recorder.health()
         return out
 
     def status(self) -> dict:
@@ -378,6 +389,7 @@ class Service:
             "events": list(self.events), "recording": str(self.recording_path) if self.recording_path else None,
             "links": {"fc": self.fc.health(), **{name: link.health() for name, link in self.serial.items()}},
             "telemetry": self.telemetry.health(),
+            "recorder": self.recorder.health() if self.recorder is not None else None,
         }
         out.update(self.latency.summary("latency_ms"))
         out.update(self.solve.summary("mpc_solve_ms"))
