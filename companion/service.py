@@ -239,6 +239,7 @@ class Service:
         self.latency = LatencyStats()
         self.solve = LatencyStats()
         self.events: list[dict] = []
+        self._dropping: dict[str, int] = {}  # link -> chunks dropped in its current run of drops
         self._stop = threading.Event()
         self._fc_status: FcStatus | None = None
         self._last_imu_arrival: float | None = None
@@ -261,10 +262,17 @@ class Service:
             self.queue.put_nowait(chunk)
         except queue.Full:
             # Decoded but never recorded: replay of this link diverges from here on, and
-            # the recording says so.
+            # the recording says so, once per run of drops (an event per chunk under a
+            # flood grew the recorder's never-dropping queue by ~35000 records a second).
             self.counters["queue_dropped"] += 1
-            if self.recorder is not None:
+            run = self._dropping.get(chunk.link, 0)
+            self._dropping[chunk.link] = run + 1
+            if run == 0 and self.recorder is not None:
                 self.recorder.event(chunk.t, "queue_dropped", {"link": chunk.link})
+        else:
+            dropped = self._dropping.pop(chunk.link, 0)
+            if dropped and self.recorder is not None:
+                self.recorder.event(chunk.t, "queue_resumed", {"link": chunk.link, "dropped": dropped})
 
     # -- control side ------------------------------------------------------------------------
     def _ingest(self, chunk: Chunk) -> bool:
