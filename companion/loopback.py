@@ -111,6 +111,19 @@ def load_estimates(path: Path) -> list[EstimateRecord]:
     return [r for r in read_recording(path) if isinstance(r, EstimateRecord)]
 
 
+# The systemd unit's Nice=-10: on the vehicle the service runs above everything else on
+# the board, and the FC it talks to has a processor of its own. Without the privilege to
+# raise priority (not root) both processes simply run at the default.
+SERVICE_NICE = -10
+
+
+def _raise_priority() -> None:
+    try:
+        os.nice(SERVICE_NICE)
+    except OSError:
+        pass
+
+
 def _wait_for(path: Path, deadline: float, proc: subprocess.Popen) -> None:
     while not path.exists():
         if proc.poll() is not None:
@@ -237,7 +250,8 @@ class Loopback:
     def _spawn(self, args: list[str], log_name: str) -> subprocess.Popen:
         log = (self.run.directory / f"{log_name}.log").open("a")
         self._logs.append(log)
-        return subprocess.Popen([sys.executable, "-m", "companion.cli", *args], stdout=log, stderr=subprocess.STDOUT)
+        return subprocess.Popen([sys.executable, "-m", "companion.cli", *args], stdout=log, stderr=subprocess.STDOUT,
+                                preexec_fn=_raise_priority)
 
     def start_vehicle(self, timeout: float = 60.0) -> None:
         """The virtual vehicle; returns once its ports and ptys exist."""
@@ -279,7 +293,7 @@ class Loopback:
         status = json.loads(run.summary.read_text())
         estimates = load_estimates(run.recording) if run.recording.exists() else []
         result = score(self.trajectory, dict(np.load(run.truth)), status.get("trajectory_t0"), estimates)
-        result.update({k: v for k, v in status.items() if k.startswith(("latency_ms", "mpc_solve_ms"))})
+        result.update({k: v for k, v in status.items() if k.startswith(("latency_ms", "mpc_solve_ms", "mpc_cpu"))})
         result.update({
             "phase": status["phase"], "failsafe_reason": status["failsafe_reason"],
             "crashed": any(e.get("event") == "crash" for e in self.vehicle_summary().get("events", [])),

@@ -238,6 +238,7 @@ class Service:
                          "commands": 0, "estimator_rejected": 0}
         self.latency = LatencyStats()
         self.solve = LatencyStats()
+        self.solve_cpu = LatencyStats()
         self.events: list[dict] = []
         self._dropping: dict[str, int] = {}  # link -> chunks dropped in its current run of drops
         self._stop = threading.Event()
@@ -365,6 +366,10 @@ class Service:
         if imu_arrival is not None:
             self.latency.add((sent - imu_arrival) * 1e3)
         self.solve.add(cmd.solve_ms)
+        cpu = getattr(self.pilot.controller, "cpu_ms", None)
+        if cpu:
+            # Against the wall time above: what the solve costs versus what preemption adds.
+            self.solve_cpu.add(cpu[-1])
         if self.recorder is not None:
             self.recorder.setpoint(cmd)
         self.telemetry.publish("setpoint", {"t": t, "body_rates": cmd.body_rates, "thrust_normalized": cmd.thrust_normalized,
@@ -401,6 +406,7 @@ class Service:
         }
         out.update(self.latency.summary("latency_ms"))
         out.update(self.solve.summary("mpc_solve_ms"))
+        out.update(self.solve_cpu.summary("mpc_cpu_solve_ms"))
         return out
 
     def stop(self) -> None:
