@@ -392,6 +392,9 @@ def test_module_entry_prints_ports_and_stops_on_sigterm(tmp_path):
         info = json.loads(status.read_text())
         assert info["ptys"]["gnss"] == str(tmp_path / "gnss") and Path(info["ptys"]["gnss"]).is_symlink()
         assert sink.wait("HEARTBEAT", timeout=10.0).autopilot == mavlink.MAV_AUTOPILOT_PX4
+        # A sensor message proves simulated time has run (the first heartbeat goes out before).
+        sink.wait("HIGHRES_IMU", timeout=10.0)
+        time.sleep(0.1)
         proc.send_signal(signal.SIGTERM)
         out, _ = proc.communicate(timeout=15.0)
     except (AssertionError, subprocess.TimeoutExpired) as e:
