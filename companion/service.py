@@ -298,20 +298,26 @@ class Service:
         return imu
 
     def _drain(self, timeout: float) -> float | None:
-        """Wait up to ``timeout`` for data, then ingest what is queued, in order, until a
-        tick is due; the arrival time of the newest IMU sample ingested (None if none).
+        """Wait up to ``timeout`` for data, then ingest what is queued, in order, until the
+        queue is empty or a tick is due after a whole control period of ingesting; the
+        arrival time of the newest IMU sample ingested (None if none).
 
         Data arriving faster than it can be ingested (a flood) keeps the queue from ever
         emptying: draining it to the end stopped the control loop for as long as the flood
-        lasted. What is left waits for the next drain; what no longer fits the queue is
-        dropped and counted (``queue_dropped``)."""
+        lasted. Stopping as soon as a tick is due instead cut the catch-up after one slow
+        tick (the reference table built at take-off: 140 ms for a 5-minute trajectory) to
+        a single chunk, and the next tick saw the IMU as stale. What is left waits for the
+        next drain; what no longer fits the queue is dropped and counted (``queue_dropped``)."""
         imu_arrival = None
+        budget = 1.0 / self.settings.service.control_rate_hz
         try:
             chunk = self.queue.get(timeout=timeout)
+            start = self.clock()
             while True:
                 if self._ingest(chunk):
                     imu_arrival = chunk.t
-                if self.clock() >= self._next_tick:
+                now = self.clock()
+                if now >= self._next_tick and now - start >= budget:
                     break
                 chunk = self.queue.get_nowait()
         except queue.Empty:
