@@ -195,8 +195,8 @@ def flipped_frame(rng: random.Random) -> bytes:
     leaves a CRC-valid frame: that is a valid frame for a decoder without the key)."""
     data = bytearray(message_frame(rng))
     covered = len(data) - (13 if data[0] == 0xFD and data[2] & 1 else 0)
-    for _ in range(rng.randint(1, 3)):
-        data[rng.randrange(covered)] ^= 1 << rng.randrange(8)
+    for bit in rng.sample(range(8 * covered), rng.randint(1, 3)):  # distinct bits: two flips must not cancel
+        data[bit // 8] ^= 1 << bit % 8
     return bytes(data)
 
 
@@ -523,33 +523,38 @@ def tlog_frames() -> tuple[bytes, list[tuple[int, int]], list[bytes]]:
 
 def tlog_case(seed: int, mode: str, n: int, window: int) -> Counter:
     """A window of the real tlog (ArduCopter, MAVLink 1, 8-byte timestamps between frames)
-    with ``n`` corruptions of ``mode``: every frame none landed in is recovered, at least
-    (frames − touched) come out, and every frame that comes out is an original one or made
-    by the corruption (not in the clean capture: a CRC collision across a seam)."""
+    with ``n`` corruptions of ``mode``: every frame none landed in is recovered unless a
+    frame made by the corruption (a CRC collision across a seam, not in the clean capture)
+    overlaps it — the loss condition, counted as ``hidden`` — so at least (frames − touched
+    − hidden) come out, and every frame that comes out is an original one or such a stray."""
     data, spans, frames = tlog_frames()
     rng = random.Random(seed)
     w0 = rng.randrange(max(1, len(data) - window))
-    w1 = w0 + window
     # Frames do not overlap: starts and ends are both sorted.
-    inside = range(bisect.bisect_left(spans, (w0, 0)), bisect.bisect_right(_CAPTURE["ends"], w1))
-    part = data[w0:w1]
+    inside = range(bisect.bisect_left(spans, (w0, 0)), bisect.bisect_right(_CAPTURE["ends"], w0 + window))
+    if not inside:
+        return Counter(cases_without_frames=1)
+    # The window ends in the timestamp after its last frame, not inside a frame: what
+    # follows a cut frame (the padding, an insertion) could complete it.
+    part = data[w0:spans[inside[-1]][1] + rng.randrange(8)]
     local = [(spans[k][0] - w0, spans[k][1] - w0) for k in inside]
     originals = [frames[k] for k in inside]
-    if not local:
-        return Counter(cases_without_frames=1)
     corrupted, touched = corrupt(part, local, rng, mode, n)
     dec = RecordingDecoder()
     dec.decode(0.0, corrupted + PAD)
     check_accounting(dec)
     recovered = Counter(dec.accepted)
     untouched = Counter(originals[k] for k in range(len(local)) if k not in touched)
-    assert not untouched - recovered
     original_set = set(originals)
-    assert sum(recovered[f] for f in original_set) >= len(local) - len(touched)
-    strays = [f for f in dec.accepted if f not in original_set]
-    assert all(f not in data for f in strays)
+    strays = [(o, f) for o, f in zip(frame_offsets(corrupted, dec.accepted), dec.accepted) if f not in original_set]
+    assert all(f not in data for _, f in strays)  # made by the corruption (a CRC collision)
+    lost = untouched - recovered
+    for f in lost:  # only as the loss condition says: a stray overlaps it
+        at = [i for i in range(len(corrupted)) if corrupted.startswith(f, i)]
+        assert any(o < p + len(f) and p < o + len(g) for p in at for o, g in strays)
+    assert sum(recovered[f] for f in original_set) + sum(lost.values()) >= len(local) - len(touched)
     return decoder_stats(dec) + Counter(expected=sum(untouched.values()), recovered=sum((untouched & recovered).values()),
-                                        strays=len(strays), touched=len(touched))
+                                        hidden=sum(lost.values()), strays=len(strays), touched=len(touched))
 
 
 # --- properties --------------------------------------------------------------------------
@@ -606,7 +611,7 @@ def test_whole_corrupted_tlog():
     """The whole capture, 2000 mixed corruptions."""
     data, spans, _ = tlog_frames()
     stats = tlog_case(1, "mixed", 2000, len(data))
-    assert stats["recovered"] == stats["expected"] > 50_000
+    assert stats["recovered"] + stats["hidden"] == stats["expected"] > 50_000
 
 
 # --- the rules, one at a time -------------------------------------------------------------
