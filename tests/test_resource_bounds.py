@@ -203,14 +203,17 @@ def test_aligner_imu_window_is_bounded():
                                        "until a fix arrives: a vehicle waiting on the ground for RTK grows by "
                                        "~20 kB per second of 100 Hz magnetometer (see the report of issue 6)")
 def test_aligner_magnetometer_samples_are_bounded():
+    """At rest, no fix yet (RTK still converging): what the aligner holds must stop growing."""
     est = Estimator(EstimatorConfig())
     rng = np.random.default_rng(4)
-    for k in range(4000):  # 10 s at rest at 400 Hz IMU / 100 Hz magnetometer, no fix
-        t = k / 400.0
+    held = []
+    for k in range(6000):  # 60 s at rest, IMU and magnetometer at 100 Hz
+        t = k / 100.0
         est.add_imu(ImuSample(t, rng.normal(0.0, 0.005, 3), np.array([0.0, 0.0, 9.81])))
-        if k % 4 == 0:
-            est.add_mag(MagSample(t, np.array([0.0, 0.45, -0.89])))
-    assert len(est._aligner._mag) <= 2 * est.config.alignment.window_s * 100.0
+        est.add_mag(MagSample(t, np.array([0.0, 0.45, -0.89])))
+        if k in (2999, 5999):
+            held.append(len(est._aligner._mag))
+    assert not est.aligned and held[1] <= held[0] + 10, held
 
 
 def test_fc_decoder_buffer_and_clock_window_are_bounded():

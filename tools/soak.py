@@ -392,7 +392,8 @@ def table(result: dict) -> str:
         f"{result['tracking_position3d_rmse_m'] or float('nan'):.3f} m, wall {result['wall_s']:.0f} s",
         f"RSS before {result['rss_before_mb']:.1f} MB, after minute 1 {s['rss_first_mb']:.1f} MB, "
         f"at the end {s['rss_last_mb']:.1f} MB (range after minute 1: {s['rss_range_after_first_mb']:.1f} MB)",
-        "trend per minute after minute 1: " + ", ".join(f"{k} {v:+.3f}" for k, v in s["trend_per_minute"].items()),
+        "trend per minute after minute 1: " + ", ".join(
+            f"{k} {v:+.3f}" for k, v in s["trend_per_minute"].items() if v is not None and np.isfinite(v)),
         f"load average at start {s['load_start']}, at the end {s['load_end']}",
     ]
     if result["top_growth"]:
