@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+import secrets
 import signal
 import socket
 import subprocess
@@ -216,7 +217,14 @@ class Loopback:
         sim_gnss = load_settings().sim.gnss
         virtual = load_virtual_config()
         companion_port = free_udp_port()
+        # MAVLink 2 signing on the FC link, as a deployment should run it: a fresh key,
+        # readable only by its owner, known to both ends.
+        key = run.directory / "mavlink.key"
+        fd = os.open(key, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "w") as f:
+            f.write(secrets.token_hex(32))
         vehicle_table = {
+            "signing_key_file": str(key),
             "start_position": [float(start.p[0, 0]), float(start.p[0, 1]), 0.0],
             "start_yaw": float(start.yaw[0]),
             "gnss_pty": str(run.directory / "gnss"), "mag_pty": str(run.directory / "mag"),
@@ -233,7 +241,7 @@ class Loopback:
         service = {
             "service": {"vehicle_id": "sitl", "state_dir": str(run.directory)},
             "mission": {"trajectory": trajectory_name, "mode": mode, "start": "auto"},
-            "links.fc": {"connection": f"udpin://127.0.0.1:{companion_port}"},
+            "links.fc": {"connection": f"udpin://127.0.0.1:{companion_port}", "signing_key_file": str(key)},
             "links.gnss.port": {"url": str(run.directory / "gnss")},
             "links.gnss.decoder": {"latency_s": delay, "origin_lat_deg": sim_gnss.origin_lat_deg,
                                    "origin_lon_deg": sim_gnss.origin_lon_deg, "origin_height_m": sim_gnss.origin_height},

@@ -6,8 +6,9 @@ from .base import Chunk, Clock, Decoder, Sink
 from .fc import FcLink, FcLinkConfig
 from .fc_connection import MavlinkEndpoint, parse_connection
 from .fc_decoder import (
-    PX4_MODES, CommandAck, FcClock, FcClockConfig, FcDecoder, FcDecoderConfig, FcLocalPosition, FcStatus, FcText,
-    px4_custom_mode, px4_mode_name,
+    PAYLOAD_LIMITS, PX4_MODES, PX4_UNSIGNED_ALLOWED, CommandAck, FcClock, FcClockConfig, FcDecoder, FcDecoderConfig,
+    FcLocalPosition, FcStatus, FcText, SigningKeyError, SigningVerifier, advance_signing, enable_signing,
+    load_signing_key, px4_custom_mode, px4_mode_name, signing_timestamp,
 )
 from .mag import AXES, MagDecoder, MagDecoderConfig, encode_mag_line
 from .nmea import (
@@ -22,7 +23,9 @@ from .telemetry import (
 
 __all__ = [
     "frames", "Chunk", "Clock", "Decoder", "Sink",
-    "FcLink", "FcLinkConfig", "MavlinkEndpoint", "parse_connection", "PX4_MODES", "CommandAck", "FcClock",
+    "FcLink", "FcLinkConfig", "MavlinkEndpoint", "parse_connection", "PAYLOAD_LIMITS", "PX4_UNSIGNED_ALLOWED",
+    "SigningKeyError", "SigningVerifier", "advance_signing", "enable_signing", "load_signing_key", "signing_timestamp",
+    "PX4_MODES", "CommandAck", "FcClock",
     "FcClockConfig", "FcDecoder", "FcDecoderConfig", "FcLocalPosition", "FcStatus", "FcText", "px4_custom_mode",
     "px4_mode_name",
     "AXES", "MagDecoder", "MagDecoderConfig", "encode_mag_line", "NOMINAL_SIGMA_M", "GnssDecoder", "GnssDecoderConfig",
