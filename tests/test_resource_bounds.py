@@ -58,9 +58,9 @@ from estimator import Estimator, EstimatorConfig, FixQuality, GnssFix, ImuSample
 from estimator import ekf as ekf_module
 from links import (
     Chunk, FcClock, FcDecoder, FcLinkConfig, GnssDecoder, GnssDecoderConfig, NmeaFramer, SerialConfig, SerialLink,
-    SessionConfig, Telemetry, TelemetryConfig, encode_gnss_epoch, encode_mag_line, px4_custom_mode,
+    SessionConfig, SigningVerifier, Telemetry, TelemetryConfig, advance_signing, enable_signing, encode_gnss_epoch,
+    encode_mag_line, load_signing_key, px4_custom_mode, signing_timestamp,
 )
-from links.fc_decoder import SigningVerifier, enable_signing
 from offboard import HoverTrajectory, MpcConfig, MpcController, Pilot, ThrustModel, VehicleParams
 from sitl.sensors import GnssConfig
 from sitl.virtual_pty import PtyDevice
@@ -91,21 +91,30 @@ def _epoch(k: int) -> bytes:
 
 
 class _FcEncoder:
-    """MAVLink 2 frames as the FC (system 1, autopilot component 1) sends them."""
+    """MAVLink 2 frames as the FC (system 1, autopilot component 1) sends them; signed with
+    ``key`` when given (timestamps from the wall clock, as a signing FC's)."""
 
-    def __init__(self, system: int = 1) -> None:
-        self.mav = mavlink.MAVLink(None, srcSystem=system, srcComponent=1)
+    def __init__(self, key: bytes | None = None) -> None:
+        self.mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        self.signed = key is not None
+        if self.signed:
+            enable_signing(self.mav, key, 0)
+
+    def _pack(self, msg) -> bytes:
+        if self.signed:
+            advance_signing(self.mav, signing_timestamp(time.time()))
+        return msg.pack(self.mav)
 
     def imu(self, time_usec: int, rng: np.random.Generator) -> bytes:
         g = rng.normal(0.0, 0.005, 3)
         a = np.add(GRAVITY_FRD, rng.normal(0.0, 0.02, 3))
-        return mavlink.MAVLink_highres_imu_message(time_usec, *a, *g, 0.2, 0.0, 0.4, 1013.0, 0.0, 100.0, 25.0,
-                                                   0b111111, 0).pack(self.mav)
+        return self._pack(mavlink.MAVLink_highres_imu_message(time_usec, *a, *g, 0.2, 0.0, 0.4, 1013.0, 0.0, 100.0,
+                                                              25.0, 0b111111, 0))
 
-    def heartbeat(self, armed: bool = False) -> bytes:
-        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
-        return mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base,
-                                                 px4_custom_mode(3), mavlink.MAV_STATE_STANDBY, 3).pack(self.mav)
+    def heartbeat(self) -> bytes:
+        return self._pack(mavlink.MAVLink_heartbeat_message(
+            mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+            px4_custom_mode(3), mavlink.MAV_STATE_STANDBY, 3))
 
 
 # --- per-tick and per-message structures ----------------------------------------------------
@@ -475,12 +484,13 @@ class _FloodingFc:
     """An FC and its sensors at 10× their rates, for a service process: HIGHRES_IMU at
     4 kHz over UDP (one datagram each, as PX4 sends them), HEARTBEAT at 1 Hz (disarmed, in
     position mode), NMEA epochs at 50 Hz and magnetometer lines at 10 Hz on ptys; the
-    vehicle at rest at the origin, level, facing east. Counts the setpoints the service
-    sends back and when they arrive."""
+    vehicle at rest at the origin, level, facing east. MAVLink signed with ``key`` when
+    given. Counts the setpoints the service sends back and when they arrive."""
 
     MAG_HZ = 10.0
 
-    def __init__(self, port: int, gnss_path, mag_path) -> None:
+    def __init__(self, port: int, gnss_path, mag_path, key: bytes | None = None) -> None:
+        self.key = key
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
         self.sock.setblocking(False)
@@ -510,7 +520,7 @@ class _FloodingFc:
             pass  # the service is not listening yet
 
     def _run(self) -> None:
-        enc, rng = _FcEncoder(), np.random.default_rng(7)
+        enc, rng = _FcEncoder(self.key), np.random.default_rng(7)
         t0 = time.monotonic()
         rates = {"imu": IMU_FLOOD_HZ, "gnss": GNSS_FLOOD_HZ, "mag": self.MAG_HZ, "heartbeat": 1.0}
         while not self._stop.is_set():
@@ -570,8 +580,8 @@ FLOOD_S = 20.0
 
 @pytest.mark.slow
 def test_service_process_under_a_10x_flood_stays_responsive_and_flat(tmp_path):
-    """The service as on the vehicle (``companion run``, its real links and recording) fed
-    10× the IMU and GNSS rates: it aligns, reaches ready and streams its idle setpoints at
+    """The service as on the vehicle (``companion run``, its real links — the FC link signed
+    as the loopback configures it — and its recording) fed 10× the IMU and GNSS rates: it aligns, reaches ready and streams its idle setpoints at
     the control rate (measured where the FC receives them), its RSS stays flat once the
     flood is steady, and every chunk the links delivered is either ingested or counted as
     dropped."""
@@ -580,8 +590,10 @@ def test_service_process_under_a_10x_flood_stays_responsive_and_flat(tmp_path):
         "mission": {"start": "rc", "ready_heading_sigma_deg": 30.0},
         "links.mag.decoder": {"axes": ["x", "y", "z"]},
     })
-    port = tomllib.loads(run.vehicle_config.read_text())["virtual"]["companion"]["remote_port"]
-    fc = _FloodingFc(port, run.directory / "gnss", run.directory / "mag")
+    vehicle = tomllib.loads(run.vehicle_config.read_text())["virtual"]
+    key = vehicle.get("signing_key_file")  # the FC link is signed as the loopback configures it
+    fc = _FloodingFc(vehicle["companion"]["remote_port"], run.directory / "gnss", run.directory / "mag",
+                     load_signing_key(key) if key else None)
     rss: list[tuple[float, float]] = []
     fc.start()
     try:
