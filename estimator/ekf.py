@@ -228,6 +228,8 @@ def _transition_basis() -> tuple[np.ndarray, np.ndarray]:
     return np.array(entries)
 
 
+DT_CACHE_SIZE = 32  # distinct step lengths kept per cache (~1.7 MB for the transition bases)
+
 _PHI_ENTRIES = _transition_basis()
 
 
@@ -253,12 +255,14 @@ class ErrorStateEKF:
         independent: ``Q_θθ = σ_g² dt I``, ``Q_vv = σ_a² dt I``, ``Q_pv = σ_a² dt²/2 I``,
         ``Q_pp = σ_a² dt³/3 I``; bias random walks ``σ² dt``. Terms of order σ_bg² dt² are
         dropped (1e-9 of the kept ones). Cached per dt (timestamps quantised to µs give a
-        handful of distinct values).
+        handful of distinct values; every ``state_at`` between two IMU samples is a new one,
+        so the cache keeps the newest ``DT_CACHE_SIZE``: cleared at 257 instead, the basis
+        cache alone swung between 0 and 12 MB every 2.6 s of 100 Hz ticks).
         """
         Q = self._q_cache.get(dt)
         if Q is None:
-            if len(self._q_cache) > 256:  # jittery timestamps: keep the cache bounded
-                self._q_cache.clear()
+            if len(self._q_cache) >= DT_CACHE_SIZE:  # jittery timestamps: the oldest entry goes
+                del self._q_cache[next(iter(self._q_cache))]
             d = dt
             n = self.noise
             sa2, sg2 = n.accel_noise ** 2, n.gyro_noise ** 2
@@ -278,8 +282,8 @@ class ErrorStateEKF:
         world force ``a_w``. The returned array is reused: consume it before the next call."""
         B = self._basis_cache.get(dt)
         if B is None:
-            if len(self._basis_cache) > 256:
-                self._basis_cache.clear()
+            if len(self._basis_cache) >= DT_CACHE_SIZE:
+                del self._basis_cache[next(iter(self._basis_cache))]
             flat, src, sign, power = _PHI_ENTRIES.T
             B = np.zeros((N_ERR * N_ERR, 28))
             B[flat.astype(int), src.astype(int)] = sign * dt ** power / np.array([math.factorial(int(k)) for k in power])
