@@ -247,14 +247,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     signal.signal(signal.SIGALRM, _alarm)
-    results = []
-    for target in args.targets.split(","):
-        result = run(target, args.cases, args.seed, args.hang_s, args.replay, args.full_every)
-        results.append(result)
-        if args.replay is not None:
+    results = [run(target, args.cases, args.seed, args.hang_s, args.replay, args.full_every)
+               for target in args.targets.split(",")]
+    return report(results, args.replay is not None, args.json, table)
+
+
+def report(results: list, verbose: bool, as_json: bool, render) -> int:
+    """Print the results (with the problems' tracebacks when ``verbose``) as ``render``'s
+    table or as JSON; the exit code: 0 only if nothing escaped, hung or broke a property."""
+    if verbose:
+        for result in results:
             for what, (_, tb) in result.problems.items():
                 print(what, tb, sep="\n")
-    if args.json:
+    if as_json:
         print(json.dumps([{
             "target": r.target, "cases": r.cases, "exceptions_escaped": r.escaped, "hangs": r.hangs,
             "properties_violated": r.violated, "max_case_s": r.max_case_s, "wall_s": r.wall_s,
@@ -262,7 +267,7 @@ def main(argv: list[str] | None = None) -> int:
             "problems": {what: i for what, (i, _) in r.problems.items()},
         } for r in results], indent=1))
     else:
-        print(table(results))
+        print(render(results))
     return 0 if all(r.escaped == r.violated == r.hangs == 0 for r in results) else 1
 
 

@@ -20,7 +20,6 @@ exceptions escaped vs. properties violated) is ``tools/fuzz.py``'s.
 from __future__ import annotations
 
 import argparse
-import json
 import random
 import signal
 import sys
@@ -201,21 +200,8 @@ def main(argv: list[str] | None = None) -> int:
             if target == "tlog" and not mav.TLOG.exists():
                 print(f"tlog: skipped, {mav.TLOG} not available", file=sys.stderr)
                 continue
-            result = run(target, args.cases, args.seed, args.hang_s, args.replay, directory)
-            results.append(result)
-            if args.replay is not None:
-                for what, (_, tb) in result.problems.items():
-                    print(what, tb, sep="\n")
-    if args.json:
-        print(json.dumps([{
-            "target": r.target, "cases": r.cases, "exceptions_escaped": r.escaped, "hangs": r.hangs,
-            "properties_violated": r.violated, "max_case_s": r.max_case_s, "wall_s": r.wall_s,
-            "stats": dict(r.stats), "kinds": dict(r.kinds), "throughput_mbps": r.throughput_mbps,
-            "problems": {what: i for what, (i, _) in r.problems.items()},
-        } for r in results], indent=1))
-    else:
-        print(table(results))
-    return 0 if all(r.escaped == r.violated == r.hangs == 0 for r in results) else 1
+            results.append(run(target, args.cases, args.seed, args.hang_s, args.replay, directory))
+    return fuzz.report(results, args.replay is not None, args.json, table)
 
 
 if __name__ == "__main__":
