@@ -448,8 +448,9 @@ class Service:
                     self.tick(now, None)
                 if now >= next_health:
                     next_health = now + 0.5
-                    self.telemetry.publish("health", self.health())
-                    self.telemetry.publish("estimator", self.estimator.health())
+                    health = self.health()
+                    self.telemetry.publish("health", health)
+                    self.telemetry.publish("estimator", health["estimator"])
                     self.telemetry.publish("timing", {**self.latency.summary("latency_ms"), **self.solve.summary("mpc_solve_ms")})
                 if self.settings.service.exit_when_done and self._finished():
                     break
