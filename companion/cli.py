@@ -2,22 +2,25 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
-from offboard import export_csv, trajectory_statistics
-from sitl.virtual import add_vehicle_arguments
-
-from . import experiments, sweep
-from .config import ConfigError
+from . import cliargs as ca
+from .config import SITE_DIR, ConfigError
 from .report import error_table, stats_table, to_json
+
+# Commands that need the simulator (the `[sim]` extra); the others never import it, so the
+# vehicle's install (`pip install .`) runs `run`, `trajectory`, `inspect`, `replay`, `ground`.
+SIM_COMMANDS = ("fly", "estimate", "calibrate-mag", "identify-thrust", "sweep", "bench", "sitl")
 
 
 def _experiment_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--trajectory", default="race", help="hover, line, race, circle or a CSV file (rpg format)")
-    p.add_argument("--mode", type=int, default=1, help="trajectory mode (race 1-3, circle 1-2)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--delay", type=float, default=0.0, help="GNSS latency in seconds (compensated unless --no-compensation)")
+    p.add_argument("--trajectory", type=ca.trajectory, default="race", help="hover, line, race, circle or a CSV file (rpg format)")
+    p.add_argument("--mode", type=ca.mode, default=1, help="trajectory mode (race 1-3, circle 1-2)")
+    p.add_argument("--seed", type=ca.seed, default=0)
+    p.add_argument("--delay", type=ca.latency, default=0.0,
+                   help="GNSS latency in seconds, 0-2 (compensated unless --no-compensation)")
     p.add_argument("--no-compensation", action="store_true", help="tell the estimator the GNSS has no latency")
     p.add_argument("--noise", action="append", default=[], metavar="KEY=VALUE", help="sensor override, e.g. gnss.sigma=0.05")
     p.add_argument("--world", action="append", default=[], metavar="KEY=VALUE",
@@ -25,23 +28,25 @@ def _experiment_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--datasheet", action="store_true",
                    help="configure the estimator's IMU noise from the simulated IMU (after --noise)")
     p.add_argument("--preset", default=None, help="estimator noise preset (see estimator.presets)")
-    p.add_argument("--config", action="append", default=[], type=Path, help="extra TOML merged over the defaults")
+    p.add_argument("--config", action="append", default=[], type=ca.input_file, help="extra TOML merged over the defaults")
     p.add_argument("--fault", action="append", default=[], metavar="KIND@T[:DURATION][=MAGNITUDE]",
                    help="fly: fault at trajectory time T s under the service's failsafe rules, repeatable, "
                         "e.g. gps_loss@3:1 (kinds and defaults: sitl/faults.py)")
-    p.add_argument("--plot", type=Path, default=None, metavar="DIR", help="write PNG plots here")
+    p.add_argument("--plot", type=ca.output_dir, default=None, metavar="DIR", help="write PNG plots here")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="companion", description=__doc__)
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The whole command line; with ``command`` given and not ``sitl``, without the
+    simulated vehicle's options (which would import the simulator)."""
+    parser = ca.Parser(prog="companion", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("trajectory", help="statistics / CSV export of a trajectory")
-    p.add_argument("name", help="hover, line, race, circle or a CSV file")
-    p.add_argument("--mode", type=int, default=1)
-    p.add_argument("--csv", type=Path, default=None, metavar="OUT", help="export in the rpg/agilicious format")
-    p.add_argument("--dt", type=float, default=0.01, help="CSV sample period (s)")
+    p.add_argument("name", type=ca.trajectory, help="hover, line, race, circle or a CSV file")
+    p.add_argument("--mode", type=ca.mode, default=1)
+    p.add_argument("--csv", type=ca.output_file, default=None, metavar="OUT", help="export in the rpg/agilicious format")
+    p.add_argument("--dt", type=ca.csv_dt, default=0.01, help="CSV sample period (s), 0.001-1")
     p.add_argument("--json", action="store_true")
 
     p = sub.add_parser("fly", help="closed-loop lockstep experiment (thesis 5.5)")
@@ -56,83 +61,91 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("calibrate-mag", help="magnetometer hard/soft-iron calibration (TOML for --config)")
     p.add_argument("--simulate", action="store_true", help="fit a simulated calibration dance")
-    p.add_argument("--recording", type=Path, default=None, metavar="FILE.mcap",
+    p.add_argument("--recording", type=ca.input_file, default=None, metavar="FILE.mcap",
                    help="fit the magnetometer samples of a recorded calibration dance")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--duration", type=float, default=120.0, help="length of the dance (s)")
-    p.add_argument("--min-coverage", type=float, default=0.8, help="share of directions the dance must visit")
+    p.add_argument("--seed", type=ca.seed, default=0)
+    p.add_argument("--duration", type=ca.positive_seconds, default=120.0, help="length of the dance (s)")
+    p.add_argument("--min-coverage", type=ca.number(0.0, 1.0), default=0.8, help="share of directions the dance must visit")
     p.add_argument("--noise", action="append", default=[], metavar="KEY=VALUE", help="sensor override, e.g. mag.hard_iron=[0.3,0,0]")
-    p.add_argument("--config", action="append", default=[], type=Path, help="extra TOML merged over the defaults")
-    p.add_argument("--out", type=Path, default=None, metavar="FILE", help="write the [estimator.mag_calibration] TOML here")
+    p.add_argument("--config", action="append", default=[], type=ca.input_file, help="extra TOML merged over the defaults")
+    p.add_argument("--out", type=ca.output_file, default=None, metavar="FILE", help="write the [estimator.mag_calibration] TOML here")
     p.add_argument("--json", action="store_true")
 
     p = sub.add_parser("identify-thrust", help="thrust model (hover throttle, curve) from a flight (TOML for --config)")
     p.add_argument("--simulate", action="store_true", help="fly the simulated identification flight (the only input so far)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=ca.seed, default=0)
     p.add_argument("--noise", action="append", default=[], metavar="KEY=VALUE",
                    help="simulation override, e.g. fc.thrust_curve=0.3 (the true motor curve)")
     p.add_argument("--world", action="append", default=[], metavar="KEY=VALUE",
                    help="simulated airframe differs from the configured one, e.g. rotor_thrust_max=8.075")
-    p.add_argument("--config", action="append", default=[], type=Path, help="extra TOML merged over the defaults")
-    p.add_argument("--out", type=Path, default=None, metavar="FILE", help="write the [thrust] TOML here")
+    p.add_argument("--config", action="append", default=[], type=ca.input_file, help="extra TOML merged over the defaults")
+    p.add_argument("--out", type=ca.output_file, default=None, metavar="FILE", help="write the [thrust] TOML here")
     p.add_argument("--json", action="store_true")
 
     p = sub.add_parser("sweep", help="maximum noise levels, race mode 3 closed loop (thesis 5.6)")
     p.add_argument("--scenario", type=int, choices=(1, 2, 3), required=True,
                    help="1 angular rate (attitude at 20°), 2 position, 3 acceleration + angular rate")
-    p.add_argument("--trajectory", default="race", help="hover, line, race, circle or a CSV file (rpg format)")
-    p.add_argument("--mode", type=int, default=3)
-    p.add_argument("--delay", type=float, default=0.4, help="GNSS latency in seconds (compensated)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--steps", type=int, default=2, help="refinement rounds after the ladder")
-    p.add_argument("--jobs", type=int, default=None, help="parallel flights (default: all cores)")
+    p.add_argument("--trajectory", type=ca.trajectory, default="race", help="hover, line, race, circle or a CSV file (rpg format)")
+    p.add_argument("--mode", type=ca.mode, default=3)
+    p.add_argument("--delay", type=ca.latency, default=0.4, help="GNSS latency in seconds, 0-2 (compensated)")
+    p.add_argument("--seed", type=ca.seed, default=0)
+    p.add_argument("--steps", type=ca.number(0, 100, kind=int), default=2, help="refinement rounds after the ladder")
+    p.add_argument("--jobs", type=ca.count, default=None, help="parallel flights (default: all cores)")
     p.add_argument("--preset", default=None, help="estimator noise preset (see estimator.presets)")
     p.add_argument("--untuned", action="store_true",
                    help="keep the preset's IMU noise instead of configuring it from each case's simulated IMU")
     p.add_argument("--noise", action="append", default=[], metavar="KEY=VALUE", help="sensor override for every case")
-    p.add_argument("--config", action="append", default=[], type=Path, help="extra TOML merged over the defaults")
+    p.add_argument("--config", action="append", default=[], type=ca.input_file, help="extra TOML merged over the defaults")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
     p = sub.add_parser("bench", help="estimator, lockstep and MPC timing")
-    p.add_argument("--seconds", type=float, default=20.0)
+    p.add_argument("--seconds", type=ca.positive_seconds, default=20.0, help="simulated seconds per timing")
     p.add_argument("--json", action="store_true")
 
     p = sub.add_parser("run", help="the service on the vehicle")
-    p.add_argument("--config", action="append", default=[], type=Path, help="site TOML merged over config/companion.toml")
+    p.add_argument("--config", action="append", default=[], type=ca.input_file,
+                   help=f"site TOML merged over config/companion.toml (default: {SITE_DIR / 'companion.toml'} if it exists)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override, e.g. mission.start=auto")
-    p.add_argument("--check-config", action="store_true", help="validate, print the effective configuration, exit")
+    p.add_argument("--check-config", action="store_true",
+                   help="run every pre-arm check `run` would (configuration, trajectory, keys, devices), print the verdict, exit")
     p.add_argument("--clear-interrupted", action="store_true",
                    help="after inspecting the vehicle: allow flying again after a flight that never ended, exit")
-    p.add_argument("--record", type=Path, default=None, metavar="FILE.mcap", help="record here (default: [recording] path)")
-    p.add_argument("--summary", type=Path, default=None, metavar="FILE.json", help="write the exit summary here")
+    p.add_argument("--record", type=ca.new_file, default=None, metavar="FILE.mcap", help="record here (default: [recording] path)")
+    p.add_argument("--summary", type=ca.output_file, default=None, metavar="FILE.json", help="write the exit summary here")
     p.add_argument("--json", action="store_true", help="print the exit summary as JSON")
 
     p = sub.add_parser("sitl", help="loopback flight: virtual vehicle + service processes on real links")
-    p.add_argument("--trajectory", default="race", help="hover, line, race, circle or a CSV file (rpg format)")
-    p.add_argument("--mode", type=int, default=1)
-    p.add_argument("--delay", type=float, default=0.0, help="GNSS latency in seconds (compensated)")
+    p.add_argument("--trajectory", type=ca.trajectory, default="race", help="hover, line, race, circle or a CSV file (rpg format)")
+    p.add_argument("--mode", type=ca.mode, default=1)
+    p.add_argument("--delay", type=ca.latency, default=0.0, help="GNSS latency in seconds, 0-2 (compensated)")
     p.add_argument("--noise", action="append", default=[], metavar="KEY=VALUE", help="sensor override ([sim] keys)")
     p.add_argument("--vehicle-only", action="store_true", help="run only the virtual vehicle until interrupted")
-    p.add_argument("--vehicle-config", type=Path, default=None, metavar="FILE",
+    p.add_argument("--vehicle-config", type=ca.input_file, default=None, metavar="FILE",
                    help="TOML with a [virtual] table merged over config/virtual.toml")
-    add_vehicle_arguments(p)
-    p.add_argument("--keep", type=Path, default=None, metavar="DIR", help="keep the run's files (recording, truth) here")
-    p.add_argument("--timeout", type=float, default=None, help="give up after this many seconds")
+    if command in (None, "sitl"):
+        from sitl.virtual import add_vehicle_arguments
+
+        add_vehicle_arguments(p)
+        ca.retype(p, {"companion_port": ca.port, "companion_local_port": ca.port, "gcs_port": ca.port,
+                      "gcs_local_port": ca.port, "seed": ca.seed, "duration": ca.positive_seconds,
+                      "signing_key_file": ca.input_file})
+    p.add_argument("--keep", type=ca.output_dir, default=None, metavar="DIR", help="keep the run's files (recording, truth) here")
+    p.add_argument("--timeout", type=ca.positive_seconds, default=None, help="give up after this many seconds")
     p.add_argument("--json", action="store_true")
 
     p = sub.add_parser("inspect", help="summary of a capture: NMEA log, MAVLink tlog, recording")
-    p.add_argument("path", type=Path)
+    p.add_argument("path", type=ca.input_file)
     p.add_argument("--json", action="store_true")
 
     p = sub.add_parser("replay", help="the estimator over a recording, compared with the recorded estimates")
-    p.add_argument("path", type=Path)
+    p.add_argument("path", type=ca.input_file)
     p.add_argument("--json", action="store_true")
 
     p = sub.add_parser("ground", help="ground-station view of Zenoh telemetry")
-    p.add_argument("--config", action="append", default=[], type=Path, help="TOML with a [ground] table")
+    p.add_argument("--config", action="append", default=[], type=ca.input_file, help="TOML with a [ground] table")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="e.g. tcp/192.168.1.10:7447")
     p.add_argument("--pattern", default=None, help="vehicle key expression (default agile/*)")
-    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    p.add_argument("--duration", type=ca.positive_seconds, default=None, help="stop after this many seconds")
     p.add_argument("--json", action="store_true", help="JSON lines instead of the table")
     return parser
 
@@ -144,7 +157,8 @@ def _run(args) -> int:
 
     # stderr, which systemd hands to the journal; the journal adds the time.
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(name)s %(levelname)s %(message)s")
-    settings, table = load_service_settings(args.config, args.set)
+    config = args.config or [p for p in [SITE_DIR / "companion.toml"] if p.is_file()]
+    settings, table = load_service_settings(config, args.set)
     if args.check_config:
         print(to_json(check_config(settings)))
         return 0
@@ -152,7 +166,9 @@ def _run(args) -> int:
         marker = clear_interrupted(settings)
         print(f"removed {marker}" if marker else "no interrupted flight recorded")
         return 0
-    traj = experiments.load_trajectory(settings.mission.trajectory, settings.mission.mode)
+    from .trajectories import load_trajectory
+
+    traj = load_trajectory(settings.mission.trajectory, settings.mission.mode)
     status = run_service(settings, table, traj, recording_path=args.record)
     if args.summary is not None:
         args.summary.write_text(to_json(status))
@@ -232,68 +248,126 @@ def _print_calibration(result: dict, toml: str, args, keys: tuple[str, ...]) -> 
         print(f"# written {args.out}")
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        if args.command == "trajectory":
-            traj = experiments.load_trajectory(args.name, args.mode)
-            stats = trajectory_statistics(traj)
+def _command(argv: list[str]) -> str | None:
+    """The sub-command named in ``argv`` (its first word that is not an option)."""
+    return next((a for a in argv if not a.startswith("-")), None)
+
+
+def _dispatch(args) -> int:
+    """Run the parsed command; its exit code."""
+    if args.command == "trajectory":
+        from offboard import export_csv, trajectory_statistics
+
+        from .trajectories import load_trajectory
+
+        traj = load_trajectory(args.name, args.mode)
+        stats = trajectory_statistics(traj)
+        if args.csv is not None:
+            export_csv(traj, args.csv, dt=args.dt)
+        if args.json:
+            print(to_json(stats))
+        else:
+            print(stats_table(stats, f"Trajectory {traj.name} (mode {args.mode})"))
             if args.csv is not None:
-                export_csv(traj, args.csv, dt=args.dt)
-            if args.json:
-                print(to_json(stats))
-            else:
-                print(stats_table(stats, f"Trajectory {traj.name} (mode {args.mode})"))
-                if args.csv is not None:
-                    print(f"written {args.csv}")
-        elif args.command == "fly":
+                print(f"written {args.csv}")
+    elif args.command in ("fly", "estimate"):
+        from . import experiments
+
+        if args.command == "fly":
             result, benchmark = experiments.run_fly(args)
             title = f"{args.trajectory} mode {args.mode}, {args.controller}, state {args.state}, delay {args.delay} s"
             _print_result(result, args, title, ["tracking", "estimation"], benchmark)
-        elif args.command == "estimate":
-            result = experiments.run_estimate(args)
-            title = f"{args.trajectory} mode {args.mode}, delay {args.delay} s"
-            _print_result(result, args, title, ["estimation"])
-        elif args.command == "calibrate-mag":
-            _print_calibration(*experiments.run_calibrate_mag(args), args, (
-                "mag_samples", "mag_residual_rms", "mag_coverage", "mag_heading_rmse_deg_uncalibrated",
-                "mag_heading_rmse_deg_calibrated"))
-        elif args.command == "identify-thrust":
-            _print_calibration(*experiments.run_identify_thrust(args), args, (
-                "thrust_hover_throttle", "thrust_residual_rms_n", "thrust_u_min", "thrust_u_max", "thrust_samples"))
-        elif args.command == "sweep":
-            summary, plan = sweep.run_sweep(args.scenario, sweep.FlightSpec.from_args(args), args.steps, args.jobs)
-            print(to_json(summary) if args.json else sweep.sweep_table(summary, plan))
-        elif args.command == "run":
-            return _run(args)
-        elif args.command == "sitl":
-            from .loopback import run_sitl_command
+            # A flight that crashed or did not finish is a failed experiment, whatever was printed.
+            return 0 if result.get("completed") and not result.get("crashed") else 1
+        result = experiments.run_estimate(args)
+        _print_result(result, args, f"{args.trajectory} mode {args.mode}, delay {args.delay} s", ["estimation"])
+    elif args.command == "calibrate-mag":
+        from . import experiments
 
-            return run_sitl_command(args)
-        elif args.command == "inspect":
-            from .inspect import format_inspect, inspect_path
+        _print_calibration(*experiments.run_calibrate_mag(args), args, (
+            "mag_samples", "mag_residual_rms", "mag_coverage", "mag_heading_rmse_deg_uncalibrated",
+            "mag_heading_rmse_deg_calibrated"))
+    elif args.command == "identify-thrust":
+        from . import experiments
 
-            summary = inspect_path(args.path)
-            print(to_json(summary) if args.json else format_inspect(summary))
-        elif args.command == "replay":
-            return _replay(args)
-        elif args.command == "ground":
-            return _ground(args)
-        elif args.command == "bench":
-            result = experiments.run_bench(args.seconds)
-            if args.json:
-                print(to_json(result))
-            else:
-                for k, v in result.items():
-                    print(f"{k:32s}{v:.3f}" if isinstance(v, float) else f"{k:32s}{v}")
-    except ConfigError as e:
-        print(f"companion: configuration error: {e}", file=sys.stderr)
-        return 2
-    except (FileNotFoundError, ValueError) as e:
-        print(f"companion: {e}", file=sys.stderr)
-        return 2
+        _print_calibration(*experiments.run_identify_thrust(args), args, (
+            "thrust_hover_throttle", "thrust_residual_rms_n", "thrust_u_min", "thrust_u_max", "thrust_samples"))
+    elif args.command == "sweep":
+        from . import sweep
+
+        summary, plan = sweep.run_sweep(args.scenario, sweep.FlightSpec.from_args(args), args.steps, args.jobs)
+        print(to_json(summary) if args.json else sweep.sweep_table(summary, plan))
+    elif args.command == "run":
+        return _run(args)
+    elif args.command == "sitl":
+        from .loopback import run_sitl_command
+
+        return run_sitl_command(args)
+    elif args.command == "inspect":
+        from .inspect import format_inspect, inspect_path
+
+        summary = inspect_path(args.path)
+        print(to_json(summary) if args.json else format_inspect(summary))
+    elif args.command == "replay":
+        return _replay(args)
+    elif args.command == "ground":
+        return _ground(args)
+    elif args.command == "bench":
+        from . import experiments
+
+        result = experiments.run_bench(args.seconds)
+        if args.json:
+            print(to_json(result))
+        else:
+            for k, v in result.items():
+                print(f"{k:32s}{v:.3f}" if isinstance(v, float) else f"{k:32s}{v}")
     return 0
 
 
+def main(argv: list[str] | None = None) -> int:
+    """Exit codes: 0 done, 1 the command ran and failed (a flight that did not complete,
+    a replay that differs), 2 a user error (option, file, configuration: one line naming
+    it, no traceback), 130 interrupted (Ctrl-C), 141 output pipe closed (``| head``).
+    Anything else is a crash: the traceback and a non-zero code, as Python gives it."""
+    argv = sys.argv[1:] if argv is None else argv
+    try:
+        args = build_parser(_command(argv)).parse_args(argv)
+    except SystemExit as e:  # a refused option (2, message printed) or --help (0)
+        return e.code if isinstance(e.code, int) else 2
+    try:
+        return _dispatch(args)
+    except ConfigError as e:
+        print(f"companion {args.command}: configuration error: {e}", file=sys.stderr)
+        return 2
+    except (OSError, ValueError) as e:
+        if isinstance(e, BrokenPipeError):
+            raise
+        where = f"{e.filename}: " if getattr(e, "filename", None) and str(e.filename) not in str(e) else ""
+        print(f"companion {args.command}: {where}{e.strerror if isinstance(e, OSError) and e.strerror else e}",
+              file=sys.stderr)
+        return 2
+    except ModuleNotFoundError as e:
+        if args.command in SIM_COMMANDS and e.name in ("numba", "matplotlib"):
+            print(f"companion {args.command}: needs {e.name}: pip install 'agile-companion[sim,plots]'", file=sys.stderr)
+            return 2
+        raise
+    except KeyboardInterrupt:
+        print(f"companion {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+def entry() -> int:
+    """The console script: ``main`` with a closed output pipe (``companion ... | head``)
+    ending quietly, as a Unix tool does."""
+    try:
+        code = main()
+        sys.stdout.flush()
+        return code
+    except BrokenPipeError:
+        # Python would report the flush at exit again: point stdout at nothing first.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(entry())

@@ -9,6 +9,8 @@ of range. Nothing in a config file is ever evaluated as code.
 from __future__ import annotations
 
 import dataclasses
+import importlib.resources
+import os
 import tomllib
 import types
 import typing
@@ -19,7 +21,26 @@ import numpy as np
 
 T = TypeVar("T")
 
-CONFIG_DIR = Path(__file__).resolve().parents[1] / "config"
+# The site's own files (README "Deployment"): `companion run` without --config merges
+# SITE_DIR/companion.toml over the defaults when it exists.
+SITE_DIR = Path("/etc/agile-companion")
+ENV_CONFIG_DIR = "AGILE_COMPANION_CONFIG_DIR"
+
+
+def defaults_dir() -> Path:
+    """Where the configuration defaults are: ``$AGILE_COMPANION_CONFIG_DIR`` when set (a
+    replacement set of defaults), the checkout's ``config/`` when running from a source
+    tree (or an editable install), else the copy installed with the package
+    (``companion/defaults``, see pyproject.toml)."""
+    if os.environ.get(ENV_CONFIG_DIR):
+        return Path(os.environ[ENV_CONFIG_DIR])
+    checkout = Path(__file__).resolve().parents[1] / "config"
+    if (checkout / "companion.toml").is_file():
+        return checkout
+    return Path(str(importlib.resources.files(__package__) / "defaults"))
+
+
+CONFIG_DIR = defaults_dir()
 
 
 class ConfigError(ValueError):

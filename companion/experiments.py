@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import time
 from dataclasses import dataclass, field
@@ -15,8 +14,7 @@ from estimator import (
     AttitudeSample, Estimator, EstimatorConfig, GnssFix, MagCalibration, MagSample, NoiseParams, fit_ellipsoid,
 )
 from offboard import (
-    GeometricConfig, GeometricController, LibraryConfig, MpcConfig, MpcController, Pilot, PilotConfig, VehicleParams,
-    library,
+    GeometricConfig, GeometricController, MpcConfig, MpcController, Pilot, PilotConfig, VehicleParams,
 )
 from offboard.thrust_model import ThrustModel, identify_thrust
 from sitl import ImuConfig, SimConfig, calibration_dance, heading_errors, lockstep_speed, thrust_identification_flight
@@ -25,6 +23,7 @@ from sitl.lockstep import CompanionView, LockstepConfig, flight_metrics, fly
 
 from .config import CONFIG_DIR, apply_overrides, build, load_toml, merge
 from .flight import FailsafeConfig, Observation, check_flight
+from .trajectories import library_config, load_trajectory, make_trajectory  # noqa: F401 (re-exported)
 
 DEFAULT_FILES = ("vehicle.toml", "sitl.toml", "estimator.toml", "controller.toml")
 # The service's file, of which experiments take the failsafe rules' settings only.
@@ -73,25 +72,6 @@ def load_settings(
     settings = build(ExperimentSettings, table, "configuration")
     world = build(VehicleParams, apply_overrides(table.get("vehicle", {}), world_overrides), "--world")
     return dataclasses.replace(settings, sim=dataclasses.replace(settings.sim, vehicle=world))
-
-
-@functools.lru_cache(maxsize=1)
-def library_config() -> LibraryConfig:
-    """The trajectory library (track waypoints, mode limits) from ``config/trajectories.toml``."""
-    path = CONFIG_DIR / "trajectories.toml"
-    return build(LibraryConfig, load_toml(path), str(path))
-
-
-def make_trajectory(name: str, mode: int = 1, **overrides):
-    """A named trajectory of the configured library (see ``offboard.library.make_trajectory``)."""
-    return library.make_trajectory(name, mode, library_config(), **overrides)
-
-
-def load_trajectory(name: str, mode: int = 1):
-    """A named trajectory of the library or an rpg-format CSV file."""
-    if name.endswith(".csv") and not Path(name).is_file():
-        raise FileNotFoundError(f"no trajectory file {name}")
-    return make_trajectory(name, mode)
 
 
 def _settings_for(args) -> ExperimentSettings:

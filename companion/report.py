@@ -27,6 +27,14 @@ def _fmt(v: Any, scale: float, unit: str) -> str:
     return f"{v * scale:.2f} {unit}"
 
 
+def _change(v: float | None, b: float | None, scale: float) -> str:
+    """Relative change against the benchmark, in %; "—" when the benchmark rounds to zero
+    in the table (a truth-state benchmark of 0.003 cm would turn 1 cm into +29805066 %)."""
+    if v is None or b is None or not (math.isfinite(v) and math.isfinite(b)) or abs(b * scale) < 0.005:
+        return "—"
+    return f"{(v - b) / b * 100:+.1f}"
+
+
 def error_table(result: dict, prefix: str, title: str, benchmark: dict | None = None) -> str:
     """Rows of ``{prefix}_*`` errors; with ``benchmark``, the thesis' three columns
     (implementation, benchmark, relative change)."""
@@ -41,7 +49,7 @@ def error_table(result: dict, prefix: str, title: str, benchmark: dict | None = 
             lines.append(f"{label:28s}{_fmt(v, scale, unit):>12s}")
         else:
             b = benchmark.get(f"{prefix}_{key}")
-            change = f"{(v - b) / b * 100:+.1f}" if v is not None and b else "—"
+            change = _change(v, b, scale)
             lines.append(f"{label:28s}{_fmt(v, scale, unit):>16s}{_fmt(b, scale, unit):>12s}{change:>12s}")
     return "\n".join(lines)
 
