@@ -191,7 +191,8 @@ def _replay(args) -> int:
     else:
         for k, v in summary.items():
             print(f"{k:28s}{v}")
-    return 0 if summary.get("identical") else 1
+    # Nothing compared is no evidence of anything (a damaged or empty recording).
+    return 0 if summary.get("identical") and summary.get("estimates", 0) > 0 else 1
 
 
 def _ground(args) -> int:

@@ -89,7 +89,7 @@ def inspect_nmea(path: Path) -> dict:
     times = list(np.asarray(gga_tod) + 86400.0 * np.cumsum(np.r_[0.0, np.diff(gga_tod)] < -43200.0))
     duration, rate, gap = _gaps(times)
     decoder = GnssDecoder()
-    fixes = decoder.decode(0.0, data)
+    fixes = decoder.decode(0.0, data) + decoder.flush()
     sigma = np.median([f.sigma for f in fixes], axis=0).tolist() if fixes else None
     c = framer.counters
     return {
@@ -186,14 +186,23 @@ def inspect_path(path: str | Path) -> dict:
     return inspector(path)
 
 
-def _counts_table(title: str, counts: dict[str, int], rates: dict[str, float] | None = None) -> list[str]:
+FIX_QUALITY_LABELS = {
+    "0": "invalid", "1": "single", "2": "DGPS", "3": "PPS", "4": "RTK fixed", "5": "RTK float",
+    "6": "dead reckoning", "7": "manual", "8": "simulation", "empty": "no fix field",
+}
+"""NMEA GGA fix quality codes (field 6) as an operator reads them."""
+
+
+def _counts_table(title: str, counts: dict[str, int], rates: dict[str, float] | None = None,
+                  labels: dict[str, str] | None = None) -> list[str]:
     if not counts:
         return []
-    width = max(len(k) for k in counts)
+    names = {k: f"{k} {labels[k]}" if labels and k in labels else k for k in counts}
+    width = max(len(v) for v in names.values())
     lines = [f"  {title}"]
     for k, n in counts.items():
         rate = f"  {rates[k]:8.2f} Hz" if rates and k in rates else ""
-        lines.append(f"    {k:<{width}}  {n:>8d}{rate}")
+        lines.append(f"    {names[k]:<{width}}  {n:>8d}{rate}")
     return lines
 
 
@@ -210,7 +219,8 @@ def _nmea_lines(s: dict) -> list[str]:
     ]
     lines += _counts_table("talkers", s["nmea_talkers"])
     lines += _counts_table("sentence types", s["nmea_types"])
-    lines += _counts_table("GGA fix quality", s["gga_fix_quality"])
+    lines += _counts_table("GGA fix quality", s["gga_fix_quality"], labels=FIX_QUALITY_LABELS)
+    lines += _counts_table("decoded fixes by quality", s["gnss_fix_quality"], labels=FIX_QUALITY_LABELS)
     return lines
 
 
@@ -225,7 +235,31 @@ def _tlog_lines(s: dict) -> list[str]:
     return lines
 
 
-FORMATTERS: dict[str, Callable[[dict], list[str]]] = {"nmea": _nmea_lines, "tlog": _tlog_lines}
+def _detail(detail: dict) -> str:
+    """An event's detail, its reason first (what an operator looks for)."""
+    items = sorted(detail.items(), key=lambda kv: kv[0] != "reason")
+    return ", ".join(f"{v}" if k == "reason" else f"{k}={v}" for k, v in items)
+
+
+def _mcap_lines(s: dict) -> list[str]:
+    state = "complete" if s["complete"] else "TRUNCATED"
+    lines = [
+        f"  recording          {s['file_bytes']:>8d} bytes, {s['duration_s']:.1f} s, {state}"
+        + (f" ({s['error']})" if s["error"] else ""),
+        f"  damage             {s['corrupt_chunks']:>8d} corrupt chunk(s) skipped ({s['corrupt_bytes']} bytes), "
+        f"{s['bad_records']} malformed record(s)",
+        f"  estimates          {s['estimates']:>8d}, setpoints {s['setpoints']}",
+    ]
+    lines += _counts_table("links (chunks)", {k: v["chunks"] for k, v in s["links"].items()})
+    lines += _counts_table("setpoint sources", s["setpoint_sources"])
+    if s["timeline"]:
+        t0 = s["t_start"]
+        lines.append(f"  events (time from the first record, of {sum(s['events'].values())})")
+        lines += [f"    {e['t'] - t0:8.2f} s  {e['kind']:<16s} {_detail(e['detail'])}" for e in s["timeline"]]
+    return lines
+
+
+FORMATTERS: dict[str, Callable[[dict], list[str]]] = {"nmea": _nmea_lines, "tlog": _tlog_lines, "mcap": _mcap_lines}
 """Format → table lines; formats without one are listed key by key."""
 
 

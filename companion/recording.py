@@ -60,12 +60,15 @@ recorded order, reproduces every recorded estimate exactly.
 from __future__ import annotations
 
 import base64
+import io
 import json
 import logging
 import math
+import mmap
 import os
 import platform
 import queue
+import struct
 import threading
 import time
 from collections import Counter
@@ -78,10 +81,12 @@ from typing import TYPE_CHECKING, Any, Callable, Iterator, Mapping
 import lz4.frame
 import numpy as np
 import zstandard
-from mcap.exceptions import InvalidMagic
-from mcap.records import Channel, Message, Metadata
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import EndOfFile
+from mcap.opcode import Opcode
+from mcap.records import Channel, DataEnd, Footer, Header, Message, Metadata, Schema
 from mcap.records import Chunk as McapChunk
-from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.stream_reader import breakup_chunk
 from mcap.writer import MCAP0_MAGIC as _MAGIC
 from mcap.writer import CompressionType, Writer
 
@@ -673,14 +678,160 @@ def _chunk_records(chunk: McapChunk) -> list:
     return breakup_chunk(replace(chunk, compression="", data=data), validate_crc=True)
 
 
-def _mcap_records(f) -> Iterator:
-    """The records of an MCAP stream in file order, chunks opened by :func:`_chunk_records`;
-    CRCs validated, so a damaged chunk ends the reading like a truncation, never wrong data."""
-    for record in StreamReader(f, validate_crcs=True, emit_chunks=True).records:
-        if isinstance(record, McapChunk):
-            yield from _chunk_records(record)
-        else:
-            yield record
+# MCAP records (spec: opcode u8, content length u64 LE, content). The top-level records the
+# reader needs, and those it passes over (indexes and statistics: it reads in file order).
+_RECORD_HEAD = 9
+_TOP_LEVEL = {Opcode.HEADER: Header, Opcode.CHANNEL: Channel, Opcode.SCHEMA: Schema, Opcode.METADATA: Metadata,
+              Opcode.CHUNK: McapChunk, Opcode.DATA_END: DataEnd, Opcode.FOOTER: Footer}
+_PASSED_OVER = {Opcode.MESSAGE_INDEX, Opcode.CHUNK_INDEX, Opcode.ATTACHMENT, Opcode.ATTACHMENT_INDEX,
+                Opcode.STATISTICS, Opcode.METADATA_INDEX, Opcode.SUMMARY_OFFSET}
+# DataEnd ends the data section: opcode, length 4 (then its CRC). Nine bytes a resync can
+# look for (a chunk is recognised by decoding it).
+_DATA_END_HEAD = bytes([Opcode.DATA_END]) + (4).to_bytes(8, "little")
+
+
+@dataclass
+class _Damage:
+    """Bytes ``start``..``end`` of the file that could not be read; ``chunk``: they held a
+    chunk (or what is left of one)."""
+
+    start: int
+    end: int
+    chunk: bool
+    reason: str
+
+
+def _parse(opcode: int, content: bytes):
+    """The record of ``opcode`` from its content; ValueError when the content is not exactly one."""
+    stream = ReadDataStream(io.BytesIO(content))
+    try:
+        record = Message.read(stream, len(content)) if opcode == Opcode.MESSAGE else _TOP_LEVEL[opcode].read(stream)
+    except (EndOfFile, struct.error, UnicodeDecodeError, ValueError) as e:
+        raise ValueError(f"malformed {Opcode(opcode).name.lower()} record: {type(e).__name__}") from None
+    if stream.count != len(content):
+        raise ValueError(f"{Opcode(opcode).name.lower()} record of {len(content)} bytes holds {stream.count}")
+    return record
+
+
+class _McapScan:
+    """The top-level records of an MCAP file in file order, past damage.
+
+    Yields mcap records (a chunk as the records it holds, CRC checked) and a
+    :class:`_Damage` for each stretch that cannot be read: a record whose framing, content
+    or CRC is wrong. After damage the scan resynchronises on the next offset where a chunk
+    decodes with a valid CRC, or where the data section ends; a stretch after which nothing
+    readable follows is the file's (cut) end: ``end`` says why it stopped. Memory: the file
+    is mapped, one chunk is decoded at a time."""
+
+    def __init__(self, buf: mmap.mmap | bytes):
+        self.buf, self.size = buf, len(buf)
+        self.end: str | None = None  # why the scan stopped before the footer, None after it
+
+    def _record_at(self, pos: int) -> tuple[int, int, bytes] | None:
+        """(opcode, end, content) of a record whose framing fits the file, else None."""
+        if pos + _RECORD_HEAD > self.size:
+            return None
+        opcode = self.buf[pos]
+        end = pos + _RECORD_HEAD + int.from_bytes(self.buf[pos + 1:pos + _RECORD_HEAD], "little")
+        if end > self.size:
+            return None
+        return opcode, end, self.buf[pos + _RECORD_HEAD:end]
+
+    def _chunk_at(self, pos: int) -> tuple[int, list] | None:
+        """(end, records) of a chunk at ``pos`` that decodes and passes its CRC, else None.
+        The cheap checks first: a resync tries every 0x06 byte of a damaged stretch."""
+        found = self._record_at(pos)
+        if found is None or found[0] != Opcode.CHUNK:
+            return None
+        opcode, end, content = found
+        if len(content) < 40 or int.from_bytes(content[28:32], "little") > 4:
+            return None
+        try:
+            return end, _chunk_records(_parse(opcode, content))
+        except Exception:  # noqa: BLE001 - whatever a damaged chunk makes the decoders raise
+            return None
+
+    def _resync(self, start: int) -> tuple[int, list | None] | None:
+        """The first offset after ``start`` where reading can go on: (offset, records of
+        the chunk there) or (offset, None) at the data section's end; None if nothing follows."""
+        pos = start
+        stop = self.buf.find(_DATA_END_HEAD, start + 1)
+        while True:
+            pos = self.buf.find(bytes([Opcode.CHUNK]), pos + 1)
+            if stop != -1 and (pos == -1 or stop < pos):
+                return stop, None
+            if pos == -1:
+                return None
+            chunk = self._chunk_at(pos)
+            if chunk is not None:
+                return pos, chunk[1]
+
+    def summary_channels(self) -> list[Channel]:
+        """The channels the summary section repeats (a complete file's), so messages whose
+        channel was announced in a damaged chunk still get their topic; [] without one."""
+        at = self.size - len(_MAGIC) - _RECORD_HEAD - 20  # the footer: 3 fields, 20 bytes
+        found = self._record_at(at) if at >= len(_MAGIC) else None
+        if found is None or found[0] != Opcode.FOOTER or found[1] != self.size - len(_MAGIC):
+            return []
+        try:
+            pos = _parse(Opcode.FOOTER, found[2]).summary_start
+        except ValueError:
+            return []
+        channels = []
+        while 0 < pos < at and (found := self._record_at(pos)) is not None:
+            if found[0] == Opcode.CHANNEL:
+                try:
+                    channels.append(_parse(Opcode.CHANNEL, found[2]))
+                except ValueError:
+                    pass  # that one only; the next record's framing is still known
+            pos = found[1]
+        return channels
+
+    def records(self, metadata_only: bool = False) -> Iterator:
+        """The records (see the class); ``metadata_only``: stop at the first chunk (the
+        recorder writes its metadata before any)."""
+        pos = len(_MAGIC)
+        while pos < self.size:
+            found = self._record_at(pos)
+            reason = None
+            if found is None:
+                reason = "record framing runs past the end of the file"
+            elif found[0] not in _TOP_LEVEL and found[0] not in _PASSED_OVER and found[0] != Opcode.MESSAGE:
+                reason = f"unknown record opcode 0x{found[0]:02x}"
+            else:
+                opcode, end, content = found
+                if opcode in _PASSED_OVER:
+                    pos = end
+                    continue
+                if metadata_only and opcode == Opcode.CHUNK:
+                    return
+                try:
+                    record = _parse(opcode, content)
+                    inner = _chunk_records(record) if opcode == Opcode.CHUNK else None
+                except Exception as e:  # noqa: BLE001 - a damaged record, whatever the decoders raise
+                    reason = str(e) or type(e).__name__
+                else:
+                    if isinstance(record, Footer):
+                        if self.buf[end:end + len(_MAGIC)] != _MAGIC:
+                            self.end = "invalid closing magic"
+                        return
+                    yield from (record,) if inner is None else inner
+                    pos = end
+                    continue
+            resync = self._resync(pos)
+            is_chunk = self.buf[pos] == Opcode.CHUNK
+            if resync is None:
+                self.end = f"{reason} at byte {pos}" if found is not None else f"ends inside a record at byte {pos}"
+                if found is not None:  # a whole record there, unreadable, and nothing after it
+                    yield _Damage(pos, self.size, is_chunk, reason)
+                return
+            resume, inner = resync
+            yield _Damage(pos, resume, is_chunk, reason)
+            if inner is not None:
+                yield from inner
+                resume = self._record_at(resume)[1]
+            pos = resume
+        self.end = "ends before the footer"
 
 
 def _topic(record: Record) -> str:
@@ -693,12 +844,16 @@ class RecordingReader:
     """Iterator over a recording's records in file order (see :func:`read_recording`).
 
     After the iteration: ``complete`` (the footer was reached), ``truncated`` (the file ends
-    early or is damaged, e.g. the writer was killed; reading stops there) with ``error``
-    saying what stopped the reading, ``records`` read, ``bad_records``: messages that were
-    malformed (not JSON, a field missing or of the wrong type or shape, a time that is not
-    finite, on a channel never announced), counted and skipped. A file that does not start
-    with the MCAP magic raises ``ValueError`` (one that is a prefix of it reads as truncated,
-    empty); nothing else is raised.
+    before it, e.g. the writer was killed) with ``error`` saying what stopped the reading,
+    ``records`` read, ``bad_records``: messages that were malformed (not JSON, a field
+    missing or of the wrong type or shape, a time that is not finite, on a channel never
+    announced), counted and skipped. Damage (a bit flipped, bytes overwritten) costs only
+    the chunk it is in: the reading resynchronises on the next chunk that decodes with a
+    valid CRC; ``corrupt_chunks`` counts the stretches skipped (each from a damaged record
+    to the next readable chunk: one chunk and its index, normally), ``corrupt_bytes`` their
+    size, and ``error`` names the first. A file that does not start with the MCAP magic
+    raises ``ValueError`` (one that is a prefix of it reads as truncated, empty); nothing
+    else is raised.
     """
 
     def __init__(self, path: str | Path):
@@ -706,6 +861,7 @@ class RecordingReader:
         self.complete = self.truncated = False
         self.error: str | None = None
         self.records = self.bad_records = 0
+        self.corrupt_chunks = self.corrupt_bytes = 0
         self._records = self._read()
 
     def __iter__(self) -> RecordingReader:
@@ -719,54 +875,54 @@ class RecordingReader:
             if not _check_magic(f, self.path):
                 self.truncated, self.error = True, "ends inside the MCAP magic"
                 return
-            stream = _mcap_records(f)
-            topics: dict[int, str] = {}
-            while True:
+            with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as buf:
+                yield from self._scan(_McapScan(buf))
+
+    def _scan(self, scan: _McapScan) -> Iterator[Record]:
+        topics = {c.id: c.topic for c in scan.summary_channels()}
+        for record in scan.records():
+            if isinstance(record, _Damage):
+                self.corrupt_chunks += 1
+                self.corrupt_bytes += record.end - record.start
+                self.error = self.error or f"bytes {record.start}-{record.end} skipped: {record.reason}"
+            elif isinstance(record, Channel):
+                topics[record.id] = record.topic
+            elif isinstance(record, Message):
                 try:
-                    record = next(stream)
-                except StopIteration:  # the reader stops after the footer and the closing magic
-                    self.complete = True
-                    return
-                except InvalidMagic:
-                    self.truncated, self.error = True, "invalid closing magic"
-                    return
-                except Exception as e:  # whatever the tail of an unfinished file makes the parser raise
-                    self.truncated, self.error = True, f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
-                    return
-                if isinstance(record, Channel):
-                    topics[record.id] = record.topic
-                elif isinstance(record, Message):
-                    try:
-                        decoded = _decode(topics.get(record.channel_id), record)
-                    except (ValueError, RecursionError):
-                        self.bad_records += 1
-                        continue
-                    if decoded is not None:
-                        self.records += 1
-                        yield decoded
+                    decoded = _decode(topics.get(record.channel_id), record)
+                except (ValueError, RecursionError):
+                    self.bad_records += 1
+                    continue
+                if decoded is not None:
+                    self.records += 1
+                    yield decoded
+        self.complete = scan.end is None
+        self.truncated = not self.complete
+        if scan.end is not None and (self.error is None or not self.corrupt_chunks):
+            self.error = scan.end
+        elif scan.end is not None and scan.end not in self.error:
+            self.error = f"{self.error}; {scan.end}"
 
 
 def read_recording(path: str | Path) -> RecordingReader:
     """The records of a recording in file order (= the order they were recorded), as far as
-    the file is readable; check ``truncated`` on the returned reader afterwards."""
+    the file is readable; check ``truncated`` and ``corrupt_chunks`` on the returned reader
+    afterwards."""
     return RecordingReader(path)
 
 
 def recording_metadata(path: str | Path) -> dict:
     """The ``companion`` metadata (each key decoded from JSON; a value that is not JSON is
-    left out), ``{}`` if the file ends before it. It is written right after the header, so
+    left out), ``{}`` if the file has none readable. It is written right after the header, so
     truncated files have it. ValueError for a file that is not MCAP."""
     with Path(path).open("rb") as f:
         if not _check_magic(f, Path(path)):
             return {}
-        stream = StreamReader(f, emit_chunks=True).records
-        while True:
-            try:
-                record = next(stream)
-            except Exception:  # end of the file (or its damaged end) before the metadata
-                return {}
-            if isinstance(record, Metadata) and record.name == METADATA_NAME:
-                return dict(_json_entries(record.metadata))
+        with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as buf:
+            for record in _McapScan(buf).records(metadata_only=True):
+                if isinstance(record, Metadata) and record.name == METADATA_NAME:
+                    return dict(_json_entries(record.metadata))
+    return {}
 
 
 def _json_entries(entries: Mapping[str, str]) -> Iterator[tuple[str, Any]]:
@@ -915,14 +1071,21 @@ def replay(path: str | Path, decoders: Mapping[str, Decoder], estimator) -> Repl
     return res
 
 
+TIMELINE_MAX = 500
+"""Events ``inspect_recording`` lists (a flight has tens; a flapping link could have many)."""
+
+
 def inspect_recording(path: str | Path) -> dict:
     """Summary of a recording for ``companion inspect``: ``duration_s`` (first to last
     record time), ``records`` per topic, ``links`` (chunks and bytes per link),
     ``estimates``, ``setpoints`` / ``setpoint_sources``, ``events``
-    by kind, ``truncated`` / ``complete`` / ``error``, ``bad_records``, ``file_bytes``,
-    ``metadata_keys``."""
+    by kind, ``timeline``: the first :data:`TIMELINE_MAX` events in order (``t``, ``kind``,
+    ``detail``: the phase changes with their reasons, failsafes, link drops),
+    ``truncated`` / ``complete`` / ``error``, ``bad_records``, ``corrupt_chunks`` /
+    ``corrupt_bytes`` (damage skipped), ``file_bytes``, ``metadata_keys``."""
     path = Path(path)
     topics, links_chunks, links_bytes, sources, events = Counter(), Counter(), Counter(), Counter(), Counter()
+    timeline: list[dict] = []
     t0, t1 = math.inf, -math.inf
     reader = read_recording(path)
     for r in reader:
@@ -935,13 +1098,17 @@ def inspect_recording(path: str | Path) -> dict:
             sources[r.source] += 1
         elif isinstance(r, EventRecord):
             events[r.kind] += 1
+            if len(timeline) < TIMELINE_MAX:
+                timeline.append({"t": r.t, "kind": r.kind, "detail": r.detail})
     return {
         "path": str(path), "file_bytes": path.stat().st_size, "complete": reader.complete,
         "truncated": reader.truncated, "error": reader.error, "bad_records": reader.bad_records,
+        "corrupt_chunks": reader.corrupt_chunks, "corrupt_bytes": reader.corrupt_bytes,
         "duration_s": t1 - t0 if reader.records else 0.0, "t_start": t0 if reader.records else None,
         "t_end": t1 if reader.records else None, "records": dict(topics),
         "links": {k: {"chunks": links_chunks[k], "bytes": links_bytes[k]} for k in sorted(links_chunks)},
         "estimates": topics[TOPIC_ESTIMATE],
         "setpoints": topics[TOPIC_SETPOINT], "setpoint_sources": dict(sources), "events": dict(events),
+        "timeline": timeline,
         "metadata_keys": sorted(recording_metadata(path)),
     }

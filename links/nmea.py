@@ -480,6 +480,15 @@ class GnssDecoder:
             self._add(t, kind, msg, out)
         return out
 
+    def flush(self) -> list[GnssFix]:
+        """The stream ended (end of a capture file): the open epoch, if it has its GGA and
+        was waiting for sentences that will not come (the first epoch, or one that missed
+        an expected sentence, is otherwise emitted only when the next epoch begins)."""
+        out: list[GnssFix] = []
+        self._close(out)
+        self._epoch = None
+        return out
+
     def _add(self, t: float, kind: str, msg: pynmea2.NMEASentence, out: list[GnssFix]) -> None:
         epoch = self._epoch
         if kind != "VTG":

@@ -108,9 +108,39 @@ def test_detection_and_dispatch(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="no inspector for mcap"):
         inspect_path(mcap)
     monkeypatch.setitem(insp.INSPECTORS, "mcap", lambda p: {"format": "mcap", "chunks": 3})
+    monkeypatch.delitem(insp.FORMATTERS, "mcap")  # a format without a table is listed key by key
     assert inspect_path(mcap) == {"format": "mcap", "chunks": 3}
     assert "chunks: 3" in format_inspect(inspect_path(mcap))
     junk = tmp_path / "junk.bin"
     junk.write_bytes(bytes(range(256)))
     with pytest.raises(ValueError, match="not an NMEA capture"):
         inspect_path(junk)
+
+
+def test_last_epoch_of_a_capture_is_flushed():
+    """MIXED2 holds one epoch; the decoder emits an epoch when the next begins, so at the
+    end of the file the last one is flushed (it was lost: 1 GGA, 0 fixes)."""
+    s = inspect_path(real("nmea/pyubx2_pygpsdata-MIXED2.log"))
+    assert s["nmea_types"]["GGA"] == 1 and s["gnss_fixes"] == 1
+
+
+def test_fix_qualities_are_labelled():
+    table = format_inspect(inspect_path(real("nmea/gpsd_nmea-rtk.log")))
+    assert "4 RTK fixed" in table and "2 DGPS" in table
+
+
+def test_recording_shows_an_event_timeline_with_reasons_and_damage(tmp_path):
+    from companion.recording import Recorder, RecorderConfig
+
+    clock = iter(np.arange(0.0, 100.0, 0.5)).__next__
+    path = tmp_path / "flight.mcap"
+    with Recorder(path, {"config": {}}, clock=clock, config=RecorderConfig(fsync=False)) as rec:
+        rec.event(10.0, "aligned", {"reason": "heading sigma 1.2 deg"})
+        rec.event(12.5, "failsafe", {"reason": "GNSS stale", "action": "hold"})
+    s = inspect_path(path)
+    assert [e["kind"] for e in s["timeline"]] == ["aligned", "failsafe"]
+    assert s["corrupt_chunks"] == 0 and s["complete"]
+    table = format_inspect(s)
+    lines = [line for line in table.splitlines() if "failsafe" in line]
+    assert lines and "GNSS stale" in lines[0] and "action=hold" in lines[0] and "2.50 s" in lines[0]
+    assert "0 corrupt chunk(s)" in table

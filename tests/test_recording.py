@@ -23,7 +23,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from mcap.data_stream import ReadDataStream
 from mcap.reader import make_reader
+from mcap.records import Chunk as McapChunk
+from mcap.records import Message
+from mcap.stream_reader import breakup_chunk
 
 from companion.config import build, to_table
 from companion.recording import (
@@ -525,3 +529,86 @@ def test_default_config_replays_exactly_with_the_diagonal(tmp_path):
     assert "covariance" not in res.max_abs_diff and res.max_abs_diff["covariance_diagonal"] == 0.0
     last = [r for r in read_recording(f.path) if isinstance(r, EstimateRecord)][-1]
     assert last.covariance is None and last.covariance_diagonal.shape == (15,)
+
+
+# --- damage: one flipped bit costs one chunk --------------------------------------------------
+
+def _chunk_layout(path: Path) -> list[tuple[int, int, int]]:
+    """(offset, length, messages) of every chunk, from the file's own summary index."""
+    with path.open("rb") as f:
+        summary = make_reader(f).get_summary()
+        layout = []
+        for ci in summary.chunk_indexes:
+            f.seek(ci.chunk_start_offset + 9)  # past the opcode and the length
+            records = breakup_chunk(McapChunk.read(ReadDataStream(f)))
+            layout.append((ci.chunk_start_offset, ci.chunk_length, sum(isinstance(r, Message) for r in records)))
+    return layout
+
+
+def _keys(records) -> list[tuple]:
+    return [(type(r).__name__, r.t, getattr(r, "link", None)) for r in records]
+
+
+@pytest.fixture(scope="module")
+def chunked(tmp_path_factory) -> Path:
+    """A real recording by the recorder, with a chunk every ~8 kB (a long flight's many
+    chunks, in a few seconds)."""
+    config = RecorderConfig(covariance="diagonal", fsync=False, chunk_size_bytes=8192)
+    return fly(tmp_path_factory.mktemp("damage") / "chunked.mcap", seconds=4.0, recorder_config=config).path
+
+
+@pytest.mark.parametrize("where", ["middle", "header"])
+def test_one_flipped_bit_in_any_chunk_costs_only_that_chunk(chunked, tmp_path, where):
+    """Every chunk of a real recording in turn gets one bit flipped, in its compressed data
+    (the CRC or the decompressor finds it) or in its length field (the framing is lost and
+    the reader resynchronises on the next chunk): every other chunk's messages are read,
+    in order, and the damage is reported."""
+    data = chunked.read_bytes()
+    original = _keys(read_recording(chunked))
+    layout = _chunk_layout(chunked)
+    assert len(layout) >= 16 and sum(n for *_, n in layout) == len(original)
+    before = 0
+    for offset, length, n in layout:
+        at = offset + length // 2 if where == "middle" else offset + 1 + 5  # a high byte of the length
+        damaged = bytearray(data)
+        damaged[at] ^= 0x10
+        path = tmp_path / "damaged.mcap"
+        path.write_bytes(bytes(damaged))
+        reader = read_recording(path)
+        got = _keys(reader)
+        assert got == original[:before] + original[before + n:], (offset, len(got), len(original) - n)
+        assert reader.corrupt_chunks == 1 and reader.corrupt_bytes >= length and reader.complete
+        assert f"bytes {offset}-" in reader.error
+        s = inspect_recording(path)
+        assert s["corrupt_chunks"] == 1 and s["estimates"] == sum(k[0] == "EstimateRecord" for k in got)
+        before += n
+
+
+def test_damaged_metadata_length_loses_the_metadata_not_the_flight(chunked, tmp_path):
+    data = bytearray(chunked.read_bytes())
+    original = _keys(read_recording(chunked))
+    metadata_at = 8
+    while data[metadata_at] != 0x0C:  # walk the records (opcode, length u64, content) to the metadata
+        metadata_at += 9 + int.from_bytes(data[metadata_at + 1:metadata_at + 9], "little")
+    data[metadata_at + 1 + 6] ^= 0x01
+    path = tmp_path / "damaged.mcap"
+    path.write_bytes(bytes(data))
+    reader = read_recording(path)
+    assert _keys(reader) == original and reader.corrupt_chunks == 1 and reader.complete
+    assert recording_metadata(path) == {}
+
+
+def test_bit_flip_in_a_cut_file_keeps_the_chunks_before_and_after(chunked, tmp_path):
+    """No summary (the writer was killed): the channels are known from the chunks that
+    announced them; the damaged chunk is skipped, the cut ends the reading as a truncation."""
+    data = chunked.read_bytes()
+    layout = _chunk_layout(chunked)
+    cut = bytearray(data[:layout[-2][0] + 10])  # into the last-but-one chunk
+    offset, length, _ = layout[5]
+    cut[offset + length // 2] ^= 0x04
+    path = tmp_path / "cut.mcap"
+    path.write_bytes(bytes(cut))
+    reader = read_recording(path)
+    got = _keys(reader)
+    expected = sum(n for i, (*_, n) in enumerate(layout[:-2]) if i != 5)
+    assert len(got) == expected and reader.corrupt_chunks == 1 and reader.truncated and not reader.complete
