@@ -12,9 +12,11 @@ directly.
 """
 from __future__ import annotations
 
+import ctypes
 import json
 import os
 import secrets
+import shutil
 import signal
 import socket
 import subprocess
@@ -118,17 +120,41 @@ def load_estimates(path: Path) -> list[EstimateRecord]:
 SERVICE_NICE = -10
 
 
-def _raise_priority() -> None:
+_PR_SET_PDEATHSIG = 1
+
+
+def _child_setup() -> None:
+    """In each child before it runs: the service's priority, and SIGTERM when the
+    orchestrator dies however it dies (SIGKILL included), so no child outlives it."""
     try:
         os.nice(SERVICE_NICE)
     except OSError:
         pass
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    except (OSError, AttributeError):  # not Linux: the signal handlers below still stop the children
+        pass
 
 
-def _wait_for(path: Path, deadline: float, proc: subprocess.Popen) -> None:
+def log_tail(path: Path, lines: int = 5) -> str:
+    """The last lines of a child's log, for a message (its own error is there)."""
+    try:
+        text = path.read_text(errors="replace").strip().splitlines()
+    except OSError:
+        return ""
+    return "\n".join(text[-lines:])
+
+
+class ChildFailed(RuntimeError):
+    """A child process ended before it was ready; the message ends with its log's tail."""
+
+
+def _wait_for(path: Path, deadline: float, proc: subprocess.Popen, log: Path | None = None) -> None:
     while not path.exists():
         if proc.poll() is not None:
-            raise RuntimeError(f"process exited with {proc.returncode} before {path.name} appeared")
+            tail = log_tail(log) if log is not None else ""
+            raise ChildFailed(f"process exited with {proc.returncode} before {path.name} appeared"
+                              + (f"; its log ends:\n{tail}" if tail else ""))
         if time.monotonic() > deadline:
             raise TimeoutError(f"{path} did not appear")
         time.sleep(0.05)
@@ -167,11 +193,31 @@ def _sim_config(args):
     return sim
 
 
+def check_free(config) -> None:
+    """Refuse a vehicle whose UDP ports or pty paths another process holds (a second
+    ``sitl --vehicle-only``), naming the option that changes it; ValueError."""
+    for name, link in (("companion", config.companion), ("gcs", config.gcs)):
+        if link.local_port == 0:
+            continue
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            try:
+                s.bind((link.bind_host, link.local_port))
+            except OSError as e:
+                raise ValueError(f"UDP port {link.bind_host}:{link.local_port} is taken ({e.strerror}): another "
+                                 f"vehicle running? choose another with --{name}-local-port") from None
+    for name in ("gnss_pty", "mag_pty"):
+        path = getattr(config, name)
+        if path is not None and Path(path).is_symlink() and Path(path).exists():
+            raise ValueError(f"{path} points to a live pty ({os.readlink(path)}): another vehicle running? "
+                             f"remove it or choose another with --{name.replace('_', '-')}")
+
+
 def run_vehicle_command(args) -> int:
     """``companion sitl --vehicle-only``: the virtual vehicle with the project's configuration."""
     from sitl.virtual import config_from_args, run_vehicle
 
     config = config_from_args(args, load_virtual_config(args.vehicle_config))
+    check_free(config)
     summary = run_vehicle(_sim_config(args), config, duration_s=args.duration)
     pacing = summary["pacing"]
     print(f"stopped after {pacing['sim_s']:.1f} s: IMU lateness p99 {pacing['imu_lateness_p99_ms'] or 0:.2f} ms")
@@ -259,13 +305,14 @@ class Loopback:
         log = (self.run.directory / f"{log_name}.log").open("a")
         self._logs.append(log)
         return subprocess.Popen([sys.executable, "-m", "companion.cli", *args], stdout=log, stderr=subprocess.STDOUT,
-                                preexec_fn=_raise_priority)
+                                preexec_fn=_child_setup)
 
     def start_vehicle(self, timeout: float = 60.0) -> None:
         """The virtual vehicle; returns once its ports and ptys exist."""
         args = ["sitl", "--vehicle-only", "--vehicle-config", str(self.run.vehicle_config), "--delay", str(self.delay)]
         self.vehicle = self._spawn(args + [x for item in self.noise for x in ("--noise", item)], "vehicle")
-        _wait_for(self.run.directory / "vehicle.json", time.monotonic() + timeout, self.vehicle)
+        _wait_for(self.run.directory / "vehicle.json", time.monotonic() + timeout, self.vehicle,
+                  self.run.directory / "vehicle.log")
 
     def start_service(self, recording: Path | None = None, summary: Path | None = None) -> subprocess.Popen:
         self.service = self._spawn(["run", "--config", str(self.run.service_config),
@@ -326,17 +373,68 @@ def fly_loopback(trajectory_name: str, mode: int, run: LoopbackRun, *, timeout: 
     return loop.result()
 
 
+class Interrupted(Exception):
+    """SIGINT or SIGTERM reached the orchestrator (``signum``)."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _interrupt(signum, frame) -> None:
+    # Once: a second signal must not cut the children's stop short (it has its own timeouts).
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_IGN)
+    raise Interrupted(signum)
+
+
+# Beyond one IMU period of 2.5 ms a sample left the simulator late: it did not keep real time.
+REAL_TIME_LATENESS_MS = 2.5
+
+
+def _journal(result: dict, pacing: dict) -> list[str]:
+    """What an operator must see beside the table: why it failed safe, whether the
+    simulator kept real time."""
+    lines = []
+    if result.get("failsafe_reason"):
+        lines.append(f"failsafe: {result['failsafe_reason']}")
+    late = pacing.get("imu_lateness_max_ms")
+    if late is not None and late > REAL_TIME_LATENESS_MS:
+        lines.append(f"simulator missed real time: IMU samples up to {late:.1f} ms late "
+                     f"(p99 {pacing.get('imu_lateness_p99_ms') or 0:.1f} ms; machine load?)")
+    return lines
+
+
 def run_sitl_command(args) -> int:
+    """The loopback flight of ``companion sitl``. SIGINT/SIGTERM stop both children (they
+    are waited for) and return 128 + the signal; the run's temporary folder is removed
+    unless ``--keep``."""
     from .report import error_table, to_json
 
     if args.vehicle_only:
         return run_vehicle_command(args)
     directory = args.keep or Path(tempfile.mkdtemp(prefix="companion-sitl-"))
     directory.mkdir(parents=True, exist_ok=True)
-    result = fly_loopback(args.trajectory, args.mode, LoopbackRun(directory), seed=args.seed or 0, delay=args.delay,
-                          noise=args.noise, timeout=args.timeout)
+    handlers = {sig: signal.signal(sig, _interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        result = fly_loopback(args.trajectory, args.mode, LoopbackRun(directory), seed=args.seed or 0,
+                              delay=args.delay, noise=args.noise, timeout=args.timeout)
+        vehicle = LoopbackRun(directory).truth.with_suffix(".json")
+        pacing = json.loads(vehicle.read_text()).get("pacing", {}) if vehicle.exists() else {}
+    except Interrupted as e:
+        print(f"companion sitl: {e}: vehicle and service stopped", file=sys.stderr)
+        return 128 + e.signum
+    except RuntimeError as e:  # a child failed; its log goes with the temporary folder
+        tail = "" if isinstance(e, ChildFailed) else log_tail(directory / "service.log")
+        print(f"companion sitl: {e}" + (f"; the service's log ends:\n{tail}" if tail else ""), file=sys.stderr)
+        return 1
+    finally:
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
+        if args.keep is None:
+            shutil.rmtree(directory, ignore_errors=True)
     if args.json:
-        print(to_json(result))
+        print(to_json({**result, "vehicle_pacing": pacing}))
     else:
         title = f"loopback {args.trajectory} mode {args.mode}, delay {args.delay} s: {result['phase']}"
         print(title)
@@ -346,5 +444,7 @@ def run_sitl_command(args) -> int:
         for k in ("latency_ms_median", "latency_ms_p99", "mpc_solve_ms_median", "mpc_solve_ms_p99"):
             if k in result:
                 print(f"{k:24s}{result[k]:8.2f}")
-        print(f"files in {directory}")
+        for line in _journal(result, pacing):
+            print(line)
+        print(f"files in {directory}" if args.keep else "files removed (--keep DIR keeps them)")
     return 0 if result["completed"] else 1
