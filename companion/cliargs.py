@@ -76,6 +76,8 @@ def input_file(text: str) -> Path:
         raise argparse.ArgumentTypeError(f"{text}: no such file")
     if path.is_dir():
         raise argparse.ArgumentTypeError(f"{text}: is a directory, expected a file")
+    if not path.is_file():  # a FIFO or a device would block the read below, or never end
+        raise argparse.ArgumentTypeError(f"{text}: not a regular file")
     if not os.access(path, os.R_OK):
         raise argparse.ArgumentTypeError(f"{text}: cannot be read (permission denied)")
     try:  # root passes os.access for any mode; the open is what counts

@@ -6,6 +6,8 @@ trajectory without importing the simulator.
 from __future__ import annotations
 
 import functools
+import sys
+import time
 import warnings
 from pathlib import Path
 
@@ -24,9 +26,20 @@ def library_config() -> LibraryConfig:
     return build(LibraryConfig, load_toml(path), str(path))
 
 
+# The race's time-optimal plan takes 10-45 s on a loaded two-core machine: say so, on
+# stderr (stdout stays the command's result, e.g. JSON).
+SLOW_TRAJECTORIES = ("race",)
+
+
 def make_trajectory(name: str, mode: int = 1, **overrides) -> Trajectory:
     """A named trajectory of the configured library (see ``offboard.library.make_trajectory``)."""
-    return library.make_trajectory(name, mode, library_config(), **overrides)
+    if name not in SLOW_TRAJECTORIES:
+        return library.make_trajectory(name, mode, library_config(), **overrides)
+    print(f"planning the {name} trajectory (mode {mode}) ...", file=sys.stderr, flush=True)
+    t0 = time.monotonic()
+    traj = library.make_trajectory(name, mode, library_config(), **overrides)
+    print(f"planned the {name} trajectory in {time.monotonic() - t0:.1f} s", file=sys.stderr, flush=True)
+    return traj
 
 
 def check_csv(path: str | Path) -> None:
@@ -40,6 +53,8 @@ def check_csv(path: str | Path) -> None:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # numpy warns on an empty file; the length check says it
             cols = read_columns(path)
+    except IndexError:  # no data rows: numpy reads them as a single empty column
+        cols = {}
     except OSError as e:
         raise ValueError(f"{path}: cannot be read: {e.strerror or e}") from None
     except (ValueError, UnicodeDecodeError) as e:

@@ -1,0 +1,153 @@
+"""The new user's probe (issue 13): every bad invocation is refused with exit code 2 and one
+line naming the option or file, never a traceback; Ctrl-C and a closed pipe end quietly;
+the same quantity has the same range on every command. Each case runs ``companion`` as a
+subprocess, as a user would."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from companion.report import error_table
+
+ROOT = Path(__file__).resolve().parents[1]
+REAL_NMEA = ROOT.parent / "shared" / "data" / "real" / "nmea" / "gpsd_nmea-rtk.log"
+ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
+
+
+def companion(*args: str, cwd: Path, timeout: float = 120.0) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "companion.cli", *args], cwd=cwd, env=ENV, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def refused(result: subprocess.CompletedProcess, *needles: str) -> None:
+    """Exit 2, no traceback, one line on stderr naming what was wrong."""
+    assert result.returncode == 2, (result.returncode, result.stderr)
+    assert "Traceback" not in result.stderr and "Traceback" not in result.stdout
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr
+    for needle in needles:
+        assert needle in lines[0], (needle, lines[0])
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory) -> Path:
+    d = tmp_path_factory.mktemp("probe")
+    (d / "header-only.csv").write_text("t,p_x,p_y,p_z\n")
+    (d / "nan-row.csv").write_text("t,p_x,p_y,p_z\n0,0,0,1\n0.1,nan,0,1\n0.2,0,0,1\n")
+    (d / "existing.mcap").write_bytes(b"")
+    (d / "a folder").mkdir()
+    os.mkfifo(d / "fifo.log")
+    return d
+
+
+CASES = [
+    # (argv, what the message must name)
+    (["sitl", "--delay", "-1"], ["--delay", "[0, 2]"]),
+    (["sitl", "--delay", "nan"], ["--delay", "finite"]),
+    (["sitl", "--delay", "5"], ["--delay", "[0, 2]"]),
+    (["fly", "--delay", "3"], ["--delay", "[0, 2]"]),  # the same range as sitl's
+    (["estimate", "--delay", "2.5"], ["--delay", "[0, 2]"]),
+    (["sweep", "--scenario", "1", "--delay", "-0.1"], ["--delay", "[0, 2]"]),
+    (["sitl", "--companion-port", "70000"], ["--companion-port", "65535"]),
+    (["sitl", "--timeout", "0"], ["--timeout"]),
+    (["sitl", "--mode", "0"], ["--mode"]),
+    (["bench", "--seconds", "0"], ["--seconds"]),
+    (["trajectory", "line", "--dt", "0"], ["--dt"]),
+    (["trajectory", "line", "--dt", "1e-7"], ["--dt"]),  # was a hang
+    (["trajectory", "line", "--csv", "{d}/a folder"], ["--csv", "a folder", "directory"]),
+    (["trajectory", "{d}/header-only.csv"], ["header-only.csv", "at least two"]),
+    (["trajectory", "{d}/nan-row.csv"], ["nan-row.csv", "not finite", "line 3"]),
+    (["trajectory", "{d}/missing.csv"], ["missing.csv", "no such file"]),
+    (["trajectory", "circle", "--mode", "3"], ["circle", "mode 3"]),
+    (["fly", "--trajectory", "{d}/nan-row.csv"], ["nan-row.csv", "not finite"]),
+    (["inspect", "{d}/a folder"], ["a folder", "directory"]),
+    (["inspect", "{d}/fifo.log"], ["fifo.log", "not a regular file"]),
+    (["inspect", "{d}/header-only.csv"], ["header-only.csv", "not an NMEA capture"]),
+    (["replay", "{d}/missing.mcap"], ["missing.mcap"]),
+    (["run", "--record", "{d}/existing.mcap", "--check-config"], ["--record", "existing.mcap", "exists"]),
+    (["run", "--config", "{d}/missing.toml"], ["--config", "missing.toml"]),
+    (["run", "--summary", "{d}/a folder"], ["--summary", "a folder"]),
+    (["run", "--set", "mission.start=sometimes"], ["mission.start", "sometimes"]),
+    (["run", "--set", "mission.trajectory=nonexistent"], ["nonexistent"]),
+    (["calibrate-mag", "--min-coverage", "2"], ["--min-coverage"]),
+    (["ground", "--duration", "-1"], ["--duration"]),
+]
+
+
+@pytest.mark.parametrize("argv, needles", CASES, ids=[" ".join(a) for a, _ in CASES])
+def test_bad_invocation_is_refused_naming_it(files, argv, needles):
+    argv = [a.format(d=files) for a in argv]
+    refused(companion(*argv, cwd=files), *[n.format(d=files) for n in needles])
+
+
+def test_input_with_spaces_in_its_name_is_read(files, tmp_path):
+    if not REAL_NMEA.exists():
+        pytest.skip(f"{REAL_NMEA} not available")
+    spaced = tmp_path / "my capture (1).log"
+    spaced.write_bytes(REAL_NMEA.read_bytes())
+    result = companion("inspect", str(spaced), "--json", cwd=tmp_path)
+    assert result.returncode == 0 and '"gga_fix_quality"' in result.stdout, result.stderr
+
+
+def test_ctrl_c_during_planning_is_a_clean_interruption(tmp_path):
+    """The race is planned for tens of seconds; Ctrl-C there ends with rc 130 and a line."""
+    proc = subprocess.Popen([sys.executable, "-m", "companion.cli", "trajectory", "race", "--mode", "3"], cwd=tmp_path,
+                            env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60.0
+        # Wait until it is planning (the progress line), then interrupt it.
+        line = proc.stderr.readline()
+        assert "planning" in line and time.monotonic() < deadline, line
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30.0)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and "interrupted" in err
+
+
+def test_closed_output_pipe_ends_quietly(tmp_path):
+    """``companion ... | head``: the reader goes away; no BrokenPipeError traceback."""
+    proc = subprocess.Popen([sys.executable, "-m", "companion.cli", "trajectory", "line", "--json"], cwd=tmp_path,
+                            env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()  # before it writes: its first write meets a closed pipe
+    err = proc.stderr.read().decode()
+    proc.wait(60.0)
+    assert proc.returncode == 141 and "Traceback" not in err, err
+
+
+def test_compare_has_no_percentage_against_a_benchmark_that_rounds_to_zero():
+    result = {"tracking_position_rmse_m": 0.01, "tracking_x_rmse_m": 0.02}
+    benchmark = {"tracking_position_rmse_m": 3.4e-8, "tracking_x_rmse_m": 0.01}
+    table = error_table(result, "tracking", "t", benchmark)
+    total = next(line for line in table.splitlines() if line.startswith("Total position"))
+    x = next(line for line in table.splitlines() if line.startswith("X-axis"))
+    assert "%" not in total and "+" not in total and total.rstrip().endswith("—")
+    assert x.rstrip().endswith("+100.0")
+
+
+def test_a_second_vehicle_on_the_same_ports_is_refused(tmp_path):
+    """A second ``sitl --vehicle-only`` on the ports of a running one: refused naming the
+    option, the first one untouched."""
+    ports = ["--companion-local-port", "24581", "--gcs-local-port", "28572", "--companion-port", "24590",
+             "--gcs-port", "24591"]
+    first = subprocess.Popen([sys.executable, "-m", "companion.cli", "sitl", "--vehicle-only", *ports,
+                              "--status-out", str(tmp_path / "status.json"), "--duration", "60"],
+                             cwd=tmp_path, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 90.0
+        while not (tmp_path / "status.json").exists():
+            assert first.poll() is None and time.monotonic() < deadline
+            time.sleep(0.2)
+        refused(companion("sitl", "--vehicle-only", *ports, "--duration", "1", cwd=tmp_path),
+                "24581", "--companion-local-port")
+        assert first.poll() is None
+    finally:
+        first.send_signal(signal.SIGINT)
+        first.wait(30.0)
