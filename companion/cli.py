@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import sys
 from pathlib import Path
@@ -112,7 +113,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
                    help="after inspecting the vehicle: allow flying again after a flight that never ended, exit")
     p.add_argument("--record", type=ca.new_file, default=None, metavar="FILE.mcap", help="record here (default: [recording] path)")
     p.add_argument("--summary", type=ca.output_file, default=None, metavar="FILE.json", help="write the exit summary here")
-    p.add_argument("--json", action="store_true", help="print the exit summary as JSON")
+    p.add_argument("--json", action="store_true", help="print the exit summary (with --check-config: the checks) as JSON")
 
     p = sub.add_parser("sitl", help="loopback flight: virtual vehicle + service processes on real links")
     p.add_argument("--trajectory", type=ca.trajectory, default="race", help="hover, line, race, circle or a CSV file (rpg format)")
@@ -157,17 +158,37 @@ def _run(args) -> int:
 
     # stderr, which systemd hands to the journal; the journal adds the time.
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(name)s %(levelname)s %(message)s")
+    from .prearm import failures, service_checks, verdict
+    from .trajectories import load_trajectory
+
+    # The check plans the mission's trajectory (the race: tens of seconds); the flight reuses it.
+    load_trajectory = functools.lru_cache(maxsize=1)(load_trajectory)
+
     config = args.config or [p for p in [SITE_DIR / "companion.toml"] if p.is_file()]
     settings, table = load_service_settings(config, args.set)
-    if args.check_config:
-        print(to_json(check_config(settings)))
-        return 0
     if args.clear_interrupted:
         marker = clear_interrupted(settings)
         print(f"removed {marker}" if marker else "no interrupted flight recorded")
         return 0
-    from .trajectories import load_trajectory
-
+    checks = service_checks(settings, load_trajectory)
+    if args.check_config:
+        # Every check `run` makes; devices count here (on the vehicle they must be there).
+        ready = not failures(checks, at_start=False)
+        if args.json:
+            print(to_json({"ready": ready, "checks": [c.as_dict() for c in checks],
+                           "configuration": check_config(settings)}))
+        else:
+            print(verdict(checks))
+        return 0 if ready else 1
+    log = logging.getLogger("companion.prearm")
+    refused = failures(checks)
+    for c in checks:
+        if not c.ok:
+            (log.error if c in refused else log.warning)("pre-arm %s: %s", c.name, c.detail)
+    if refused:
+        log.error("refusing to start: %d pre-arm check(s) failed (companion run --check-config lists them)",
+                  len(refused))
+        return 2  # a configuration to fix, like any other refused input
     traj = load_trajectory(settings.mission.trajectory, settings.mission.mode)
     status = run_service(settings, table, traj, recording_path=args.record)
     if args.summary is not None:

@@ -74,7 +74,6 @@ CASES = [
     (["run", "--config", "{d}/missing.toml"], ["--config", "missing.toml"]),
     (["run", "--summary", "{d}/a folder"], ["--summary", "a folder"]),
     (["run", "--set", "mission.start=sometimes"], ["mission.start", "sometimes"]),
-    (["run", "--set", "mission.trajectory=nonexistent"], ["nonexistent"]),
     (["calibrate-mag", "--min-coverage", "2"], ["--min-coverage"]),
     (["ground", "--duration", "-1"], ["--duration"]),
 ]
@@ -84,6 +83,15 @@ CASES = [
 def test_bad_invocation_is_refused_naming_it(files, argv, needles):
     argv = [a.format(d=files) for a in argv]
     refused(companion(*argv, cwd=files), *[n.format(d=files) for n in needles])
+
+
+def test_run_refuses_an_unknown_mission_trajectory(files):
+    """The pre-arm checks refuse it (log lines: the failed check, then the refusal)."""
+    result = companion("run", "--set", "mission.trajectory=nonexistent", cwd=files)
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    line = next(x for x in result.stderr.splitlines() if "pre-arm mission.trajectory" in x)
+    assert "nonexistent" in line and "unknown trajectory" in line
+    assert "refusing to start" in result.stderr
 
 
 def test_input_with_spaces_in_its_name_is_read(files, tmp_path):
