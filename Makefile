@@ -1,4 +1,5 @@
-# Two fresh-machine entry points: `make demo` and `make test`. Both create .venv on first use.
+# Two fresh-machine entry points: `make demo` and `make test`. Both create .venv on first use
+# with the simulator, plots and test extras (the vehicle itself needs only `pip install .`).
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
@@ -6,7 +7,7 @@ BIN := $(VENV)/bin
 $(BIN)/companion: pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -e '.[test]'
+	$(BIN)/pip install -q -e '.[sim,plots,test]'
 	touch $@
 
 .PHONY: install demo test bench
