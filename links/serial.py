@@ -108,6 +108,7 @@ class SerialLink:
         self._stopping = threading.Event()
         self._thread: threading.Thread | None = None
         self._delay = config.reconnect_min_s
+        self._failed_opens = 0  # in a row, for the journal
         self._last_data_t: float | None = None
         self._counters = {k: 0 for k in (
             "bytes", "chunks", "opens", "reconnects", "open_failures", "write_errors", "decoder_errors",
@@ -191,12 +192,19 @@ class SerialLink:
             port_id = _identity(c.url) if c.is_path else None
         except _PORT_ERRORS as e:
             self._counters["open_failures"] += 1
-            _log.debug("%s: cannot open %s: %s", self.name, c.url, e)
+            self._failed_opens += 1
+            # The operator's journal: a missing or denied device is said at once, then at
+            # attempts 2, 4, 8, ... (retries go on every <= reconnect_max_s; a flood would hide the rest).
+            if self._failed_opens & (self._failed_opens - 1) == 0:
+                _log.warning("%s: cannot open %s (attempt %d, retrying every <= %g s): %s", self.name, c.url,
+                             self._failed_opens, c.reconnect_max_s, e)
             return False
         with self._lock:
             self._port, self._port_id = port, port_id
         self._counters["opens"] += 1
-        _log.info("%s: opened %s", self.name, c.url)
+        _log.info("%s: opened %s%s", self.name, c.url,
+                  f" after {self._failed_opens} failed attempt(s)" if self._failed_opens else "")
+        self._failed_opens = 0
         return True
 
     def _close(self) -> None:

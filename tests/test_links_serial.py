@@ -117,7 +117,8 @@ def test_symlink_repointed_while_the_old_pty_stays_open(link_path, started):
     new.close()
 
 
-def test_missing_device_backs_off_and_is_a_health_state(tmp_path, started):
+def test_missing_device_backs_off_and_is_a_health_state(tmp_path, started, caplog):
+    caplog.set_level("WARNING", logger="links.serial")
     sink = Collect()
     link = started(SerialLink("gnss", SerialConfig(str(tmp_path / "absent"), reconnect_min_s=0.05,
                                                    reconnect_max_s=0.2), MagDecoder(), sink))
@@ -128,6 +129,11 @@ def test_missing_device_backs_off_and_is_a_health_state(tmp_path, started):
     assert link.health()["connected"] is False and link.health()["last_data_age_s"] is None
     assert link.write(b"x") is False
     assert sink.chunks == []
+    # The journal says it at WARNING, with the attempt, at attempts 1, 2, 4, ... only.
+    warned = [r.getMessage() for r in caplog.records if "cannot open" in r.getMessage()]
+    assert warned and "absent" in warned[0] and "attempt 1," in warned[0]
+    attempts = [int(m.split("attempt ")[1].split(",")[0]) for m in warned]
+    assert attempts == [2**k for k in range(len(attempts))] and len(attempts) >= 2
 
 
 def test_loop_url_round_trip_and_bounded_stop():
