@@ -299,8 +299,10 @@ def _dispatch(args) -> int:
             result, benchmark = experiments.run_fly(args)
             title = f"{args.trajectory} mode {args.mode}, {args.controller}, state {args.state}, delay {args.delay} s"
             _print_result(result, args, title, ["tracking", "estimation"], benchmark)
-            # A flight that crashed or did not finish is a failed experiment, whatever was printed.
-            return 0 if result.get("completed") and not result.get("crashed") else 1
+            # A crash, or a flight that did not finish without a fault injected to stop it, is
+            # a failed experiment whatever was printed (a fault's failsafe is its result).
+            failed = result.get("crashed") or not (result.get("completed") or args.fault)
+            return 1 if failed else 0
         result = experiments.run_estimate(args)
         _print_result(result, args, f"{args.trajectory} mode {args.mode}, delay {args.delay} s", ["estimation"])
     elif args.command == "calibrate-mag":

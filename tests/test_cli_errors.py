@@ -159,3 +159,18 @@ def test_a_second_vehicle_on_the_same_ports_is_refused(tmp_path):
     finally:
         first.send_signal(signal.SIGINT)
         first.wait(30.0)
+
+
+@pytest.mark.parametrize("outcome, faults, rc", [
+    ({"completed": True, "crashed": False}, [], 0),
+    ({"completed": False, "crashed": True}, [], 1),  # was 0
+    ({"completed": False, "crashed": False}, [], 1),
+    ({"completed": False, "crashed": False}, ["gps_loss@1"], 0),  # the fault's failsafe is the result
+    ({"completed": False, "crashed": True}, ["gps_loss@1"], 1),
+])
+def test_fly_exit_code_says_whether_the_flight_succeeded(monkeypatch, capsys, outcome, faults, rc):
+    from companion import cli, experiments
+
+    monkeypatch.setattr(experiments, "run_fly", lambda args: (dict(outcome), None))
+    argv = ["fly", "--trajectory", "hover", "--json"] + [x for f in faults for x in ("--fault", f)]
+    assert cli.main(argv) == rc
