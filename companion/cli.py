@@ -195,6 +195,9 @@ def _run(args) -> int:
         args.summary.write_text(to_json(status))
     if args.json:
         print(to_json(status))
+    if status["phase"] != "done":  # the journal's last word: where it stopped, and why
+        reason = status.get("failsafe_reason")
+        log.warning("stopped in phase %s%s", status["phase"], f" (failsafe: {reason})" if reason else "")
     return 0 if status["phase"] == "done" else 1
 
 
