@@ -180,7 +180,7 @@ def _run(args) -> int:
         else:
             print(verdict(checks))
         return 0 if ready else 1
-    log = logging.getLogger("companion.prearm")
+    log = logging.getLogger("companion.run")
     refused = failures(checks)
     for c in checks:
         if not c.ok:
