@@ -174,3 +174,39 @@ def test_fly_exit_code_says_whether_the_flight_succeeded(monkeypatch, capsys, ou
     monkeypatch.setattr(experiments, "run_fly", lambda args: (dict(outcome), None))
     argv = ["fly", "--trajectory", "hover", "--json"] + [x for f in faults for x in ("--fault", f)]
     assert cli.main(argv) == rc
+
+
+def _children(pid: int) -> list[int]:
+    """Pids whose parent is ``pid`` (from /proc)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_sitl_stops_its_children_and_cleans_up_on_a_signal(tmp_path, sig):
+    """What timeout(1) and CI send: the vehicle and the service are stopped and waited for,
+    the temporary run folder is removed, rc 128 + signal, one line."""
+    env = {**ENV, "TMPDIR": str(tmp_path)}
+    proc = subprocess.Popen([sys.executable, "-m", "companion.cli", "sitl", "--trajectory", "hover", "--timeout", "300"],
+                            cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120.0
+        while len(children := _children(proc.pid)) < 2:  # the vehicle, then the service
+            assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+            time.sleep(0.2)
+        assert list(tmp_path.glob("companion-sitl-*"))
+        proc.send_signal(sig)
+        out, err = proc.communicate(timeout=60.0)
+    finally:
+        proc.kill()
+    assert proc.returncode == 128 + sig, err
+    assert "Traceback" not in err and "vehicle and service stopped" in err
+    assert not any(Path(f"/proc/{c}").exists() for c in children)
+    assert not list(tmp_path.glob("companion-sitl-*"))
