@@ -11,6 +11,7 @@ from sitl.virtual import add_vehicle_arguments
 from . import experiments, sweep
 from .config import ConfigError
 from .report import error_table, stats_table, to_json
+from .sensorlog import add_log_estimate_arguments, add_log_input_arguments
 
 
 def _experiment_args(p: argparse.ArgumentParser) -> None:
@@ -53,6 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("estimate", help="open-loop estimation experiment (thesis 5.4)")
     _experiment_args(p)
     p.add_argument("--compare", action="store_true", help="with --delay: also run it uncompensated and report both")
+    add_log_estimate_arguments(p)
 
     p = sub.add_parser("calibrate-mag", help="magnetometer hard/soft-iron calibration (TOML for --config)")
     p.add_argument("--simulate", action="store_true", help="fit a simulated calibration dance")
@@ -65,6 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", action="append", default=[], type=Path, help="extra TOML merged over the defaults")
     p.add_argument("--out", type=Path, default=None, metavar="FILE", help="write the [estimator.mag_calibration] TOML here")
     p.add_argument("--json", action="store_true")
+    add_log_input_arguments(p)
 
     p = sub.add_parser("identify-thrust", help="thrust model (hover throttle, curve) from a flight (TOML for --config)")
     p.add_argument("--simulate", action="store_true", help="fly the simulated identification flight (the only input so far)")
@@ -250,6 +253,11 @@ def main(argv: list[str] | None = None) -> int:
             result, benchmark = experiments.run_fly(args)
             title = f"{args.trajectory} mode {args.mode}, {args.controller}, state {args.state}, delay {args.delay} s"
             _print_result(result, args, title, ["tracking", "estimation"], benchmark)
+        elif args.command == "estimate" and (args.ulog or args.csv):
+            from .sensorlog import format_log_result, run_log_estimate
+
+            result = run_log_estimate(args)
+            print(to_json(result) if args.json else format_log_result(result))
         elif args.command == "estimate":
             result = experiments.run_estimate(args)
             title = f"{args.trajectory} mode {args.mode}, delay {args.delay} s"

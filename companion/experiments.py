@@ -251,16 +251,19 @@ def recorded_mag_fields(path: Path) -> np.ndarray:
 def run_calibrate_mag(args) -> tuple[dict, str]:
     """Hard/soft-iron fit of a calibration dance — simulated with the ``[sim.mag]``
     distortion (``--simulate``, ``--noise``/``--config``) or flown and recorded
-    (``--recording``) — its quality; returns the JSON result and the TOML table to store.
+    (``--recording``, ``--ulog``, ``--csv``) — its quality; returns the JSON result and the TOML table to store.
     ``mag_heading_rmse_deg_*`` (simulated only): heading error of the noise-free distorted
     sensor through a level turn, raw and calibrated."""
-    if args.simulate == (args.recording is not None):
-        raise ValueError("calibrate-mag: give --simulate or --recording FILE")
+    from .sensorlog import measured_mag_fields
+
     t0 = time.perf_counter()
-    if args.recording is not None:
-        fields = recorded_mag_fields(args.recording)
+    measured = measured_mag_fields(args)
+    if args.simulate == (measured is not None):
+        raise ValueError("calibrate-mag: give --simulate, --recording FILE, --ulog FILE or --csv FILE")
+    if measured is not None:
+        path, fields = measured
         if len(fields) < 20:
-            raise ValueError(f"{args.recording}: {len(fields)} magnetometer samples, too few to calibrate")
+            raise ValueError(f"{path}: {len(fields)} magnetometer samples, too few to calibrate")
         cal = fit_ellipsoid(fields, min_coverage=args.min_coverage)
         result = {"mag_offset": cal.offset.tolist(), "mag_matrix": cal.matrix.tolist(), "mag_samples": len(fields),
                   "mag_residual_rms": cal.residual_rms, "mag_coverage": cal.coverage}
