@@ -126,6 +126,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("inspect", help="summary of a capture: NMEA log, MAVLink tlog, recording")
     p.add_argument("path", type=Path)
     p.add_argument("--json", action="store_true")
+    p.add_argument("--ulog", type=Path, default=None, metavar="FLIGHT.ulg",
+                   help="with a recording: the FC's ULog beside it on one time base (EKF2, setpoints)")
+    p.add_argument("--plot", type=Path, default=None, metavar="DIR", help="with --ulog: write PNG plots here")
 
     p = sub.add_parser("replay", help="the estimator over a recording, compared with the recorded estimates")
     p.add_argument("path", type=Path)
@@ -278,6 +281,11 @@ def main(argv: list[str] | None = None) -> int:
             from .loopback import run_sitl_command
 
             return run_sitl_command(args)
+        elif args.command == "inspect" and args.ulog is not None:
+            from .fcalign import format_alignment, inspect_with_ulog
+
+            summary = inspect_with_ulog(args.path, args.ulog, args.plot)
+            print(to_json(summary) if args.json else format_alignment(summary))
         elif args.command == "inspect":
             from .inspect import format_inspect, inspect_path
 

@@ -51,7 +51,8 @@ class Reference:
     """Another estimator's output in the log (EKF2): positions/velocities ENU at ``pos.t``,
     attitudes (body FLU → ENU) at ``att.t``. ``in_frame``: positions are in the log's
     :attr:`SensorLog.frame` (the reference has a geodetic origin); otherwise in its own
-    local frame, and the comparison aligns the origins at the first common sample.
+    local frame, and the comparison aligns the origins by the least-squares translation
+    (the mean difference).
     ``xy_valid``: per position sample, whether the reference itself trusted its horizontal
     position (EKF2 without GNSS aiding dead-reckons near its origin)."""
 
@@ -242,24 +243,29 @@ def _rms(x: np.ndarray) -> float | None:
     return float(np.sqrt(np.mean(x))) if len(x) else None
 
 
-def compare(run: LogRun, ref: Reference) -> tuple[dict, dict]:
-    """Flat ``ekf2_*`` keys (the difference estimate − reference; RMS over the samples
-    where both exist) and the aligned series for plots."""
+def compare(t: np.ndarray, p: np.ndarray, v: np.ndarray, q: np.ndarray, ref: Reference) -> tuple[dict, dict]:
+    """Flat ``ekf2_*`` keys: the difference between an estimate (``p``, ``v``, ``q`` at
+    ``t``; NaN rows: none) and ``ref``, RMS over the reference's samples inside the
+    estimate's span (positions and velocities interpolated, attitude the nearest sample);
+    and the aligned series for plots."""
     out: dict = {}
-    have = np.all(np.isfinite(run.p), axis=1)
-    tp = ref.pos.t[(ref.pos.t >= run.t[have][0]) & (ref.pos.t <= run.t[have][-1])] if have.any() else ref.pos.t[:0]
-    idx = np.searchsorted(run.t, tp)
-    ok = have[idx] if len(idx) else np.zeros(0, bool)
-    idx, tp = idx[ok], tp[ok]
+    have = np.all(np.isfinite(p), axis=1) & np.all(np.isfinite(q), axis=1)
+    t, p, v, q = t[have], p[have], v[have], q[have]
+    if not len(t):
+        return out, {}
+    inside = lambda tr: tr[(tr >= t[0]) & (tr <= t[-1])]
+    tp = inside(ref.pos.t)
+    est_p, est_v = _interp(t, p, tp), _interp(t, v, tp)
     ref_p = _interp(ref.pos.t, ref.pos.v, tp)
     ref_v = _interp(ref.vel.t, ref.vel.v, tp)
-    series: dict = {"t_pos": tp, "ref_p": ref_p, "est_p": run.p[idx]}
+    series: dict = {"t_pos": tp, "ref_p": ref_p, "est_p": est_p}
     if len(tp):
-        offset = np.zeros(3) if ref.in_frame else run.p[idx[0]] - ref_p[0]
+        # Without a geodetic origin the reference's is unknown: the least-squares translation.
+        offset = np.zeros(3) if ref.in_frame else np.mean(est_p - ref_p, axis=0)
         ref_p = ref_p + offset
         series["ref_p"] = ref_p
-        d = run.p[idx] - ref_p
-        dv = run.v[idx] - ref_v
+        d = est_p - ref_p
+        dv = est_v - ref_v
         valid = np.interp(tp, ref.pos.t, ref.xy_valid.astype(float)) > 0.5
         out.update({
             "ekf2_horizontal_rms_diff_m": _rms(np.sum(d[:, :2] ** 2, axis=1)),
@@ -269,18 +275,19 @@ def compare(run: LogRun, ref: Reference) -> tuple[dict, dict]:
             "ekf2_horizontal_velocity_rms_diff_mps": _rms(np.sum(dv[:, :2] ** 2, axis=1)),
             "ekf2_position_samples": len(tp),
             "ekf2_xy_valid_fraction": float(valid.mean()),
-            "ekf2_origin": "reference point" if ref.in_frame else "aligned at the first common sample",
+            "ekf2_origin": "reference point" if ref.in_frame else "least-squares offset",
             "ekf2_origin_offset_m": offset.tolist(),
         })
-    ta = ref.att.t[(ref.att.t >= run.t[have][0]) & (ref.att.t <= run.t[have][-1])] if have.any() else ref.att.t[:0]
-    ia = np.searchsorted(run.t, ta)
-    ok = have[ia] if len(ia) else np.zeros(0, bool)
-    ia, ta = ia[ok], ta[ok]
+    ta = inside(ref.att.t)
+    near = np.clip(np.searchsorted(t, ta), 0, len(t) - 1)
+    prev = np.maximum(near - 1, 0)  # the nearer of the two neighbours
+    near = np.where(np.abs(t[prev] - ta) < np.abs(t[near] - ta), prev, near)
+    est_q = q[near]
     qr = ref.att.v[np.searchsorted(ref.att.t, ta)] if len(ta) else np.zeros((0, 4))
-    series.update({"t_att": ta, "ref_q": qr, "est_q": run.q[ia]})
+    series.update({"t_att": ta, "ref_q": qr, "est_q": est_q})
     if len(ta):
-        angle = quat.angle_between(run.q[ia], qr)
-        e_est, e_ref = quat.to_euler(run.q[ia]), quat.to_euler(qr)
+        angle = quat.angle_between(est_q, qr)
+        e_est, e_ref = quat.to_euler(est_q), quat.to_euler(qr)
         de = np.degrees(quat.wrap_angle(e_est - e_ref))
         out.update({
             "ekf2_attitude_rms_diff_deg": float(np.degrees(np.sqrt(np.mean(angle ** 2)))),
@@ -342,7 +349,7 @@ def estimate_log(log: SensorLog, base: EstimatorConfig, delay_s: float = 0.0,
     result = summarize(log, run, delay_s)
     series: dict = {}
     if log.reference is not None:
-        diff, series = compare(run, log.reference)
+        diff, series = compare(run.t, run.p, run.v, run.q, log.reference)
         result.update(diff)
     if plot_dir is not None:
         result["plots"] = [str(p) for p in write_log_plots(log, run, series, plot_dir)]

@@ -240,8 +240,7 @@ def with_nmea(log: SensorLog, ulog_path: str | Path, nmea_path: str | Path) -> S
     """``log`` with its fixes replaced by an NMEA capture's (``links.GnssDecoder``), each at
     its UTC time of validity mapped onto the log's clock through the log's own GNSS UTC
     (:func:`utc_offset_s`), arriving when valid (``--delay`` adds latency). The capture's
-    heights are ellipsoidal, EKF2's origin AMSL: EKF2 is then aligned at the first common
-    sample."""
+    heights are ellipsoidal, EKF2's origin AMSL: EKF2's origin is then fitted (least squares)."""
     from links import GnssDecoder
 
     offset = utc_offset_s(ulog_path)

@@ -1,5 +1,7 @@
 """PX4 ULog in: the real F450 log (robologs, PX4 v1.12, FMUv5) read, converted to ENU/FLU,
-run through the estimator beside the log's own EKF2 (``companion estimate --ulog``)."""
+run through the estimator beside the log's own EKF2 (``companion estimate --ulog``); and
+``companion inspect --ulog``'s time alignment of a ULog with a recording, on a synthetic
+pair with a known clock offset (no real matching ULog + recording exists)."""
 from __future__ import annotations
 
 import contextlib
@@ -18,7 +20,7 @@ from estimator import quaternion as quat
 pytest.importorskip("pyulog")
 
 ULOG = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "real" / "ulog" / "robologs_px4_fmuv5_f450_test.ulg"
-pytestmark = pytest.mark.skipif(not ULOG.is_file(), reason="../shared/data/real is absent")
+needs_log = pytest.mark.skipif(not ULOG.is_file(), reason="../shared/data/real is absent")
 
 
 def _cli(*argv: str) -> tuple[int, str, str]:
@@ -36,6 +38,8 @@ def _estimate(*extra: str) -> dict:
 
 @pytest.fixture(scope="module")
 def log():
+    if not ULOG.is_file():
+        pytest.skip("../shared/data/real is absent")
     from companion.ulog import read_ulog
 
     return read_ulog(ULOG)
@@ -73,18 +77,20 @@ def test_frames_gravity_and_attitude_agree(log):
         assert math.degrees(math.acos(up[2] / np.linalg.norm(up))) < 5.0
 
 
+@needs_log
 def test_public_case_completes_without_divergence():
     r = _estimate()
     assert r["aligned"] and r["divergences"] == 0
     assert r["fixes"] == 19 and r["fixes_fused"] + r["fixes_rejected"] + r["fixes_before_alignment"] == 19
     assert math.isfinite(r["ekf2_horizontal_rms_diff_m"]) and r["ekf2_position_samples"] > 50
-    # EKF2 never fused this GPS horizontally (xy_valid 0): its origin is unknown, aligned.
-    assert r["ekf2_xy_valid_fraction"] == 0.0 and r["ekf2_origin"].startswith("aligned")
+    # EKF2 never fused this GPS horizontally (xy_valid 0): its origin is unknown, fitted.
+    assert r["ekf2_xy_valid_fraction"] == 0.0 and r["ekf2_origin"] == "least-squares offset"
     # Roll/pitch are observable from the same IMU by both filters.
     assert r["ekf2_roll_rms_diff_deg"] < 2.0 and r["ekf2_pitch_rms_diff_deg"] < 2.0
     assert r["imu_rate_hz"] == pytest.approx(200.0, rel=0.05)
 
 
+@needs_log
 def test_declination_moves_yaw_by_its_value():
     """EKF2 took its declination from its world magnetic model (about −6° here); ours is
     configured. The yaw difference moves by exactly what we set, in the right direction."""
@@ -94,6 +100,7 @@ def test_declination_moves_yaw_by_its_value():
     assert abs(d6) < 2.0 < abs(d0)
 
 
+@needs_log
 def test_added_delay_is_compensated():
     r = _estimate("--delay", "0.3")
     assert r["gnss_latency_s"] == pytest.approx(0.41) and r["divergences"] == 0 and r["fixes_fused"] >= 10
@@ -126,6 +133,7 @@ def test_nmea_capture_placed_by_utc(log, tmp_path):
     assert json.loads(out)["divergences"] == 0
 
 
+@needs_log
 def test_bad_inputs_are_clear_errors(tmp_path):
     junk = tmp_path / "junk.ulg"
     junk.write_bytes(b"not a ulog at all" * 10)
@@ -140,7 +148,123 @@ def test_bad_inputs_are_clear_errors(tmp_path):
     assert rc == 2 and "give --simulate" in err
 
 
+@needs_log
 def test_plots_written(tmp_path):
     r = _estimate("--plot", str(tmp_path))
     assert {Path(p).name for p in r["plots"]} == {"log_position.png", "log_attitude.png", "log_fix_residuals.png"}
     assert all(Path(p).stat().st_size > 10_000 for p in r["plots"])
+
+
+# --- inspect --ulog: the alignment on a synthetic pair -------------------------------------
+
+OFFSET_S = 1000.25  # process clock − FC clock
+LATENCY_S = 0.002  # smallest FC → companion transport delay
+ORIGIN_SHIFT = np.array([3.0, -2.0, 1.0])  # EKF2's local origin vs the companion's
+
+
+def _truth(t_fc: np.ndarray):
+    """A climbing circle at 1 m/s, heading along the velocity, rolling and pitching."""
+    t = np.asarray(t_fc, dtype=float)
+    p = np.stack([2 * np.cos(0.5 * t), 2 * np.sin(0.5 * t), 1 + 0.1 * t], axis=-1)
+    v = np.stack([-np.sin(0.5 * t), np.cos(0.5 * t), np.full_like(t, 0.1)], axis=-1)
+    q = quat.from_euler(np.stack([0.2 * np.sin(2 * t), 0.1 * np.cos(3 * t), 0.5 * t + np.pi / 2], axis=-1))
+    rates = np.stack([0.3 * np.sin(2 * t), 0.2 * np.cos(3 * t), np.full_like(t, 0.5)], axis=-1)
+    return p, v, q, rates
+
+
+def _synthetic_recording(path: Path) -> None:
+    """FC bytes (HEARTBEAT, HIGHRES_IMU at 100 Hz from FC time 1 s to 6 s) arriving
+    OFFSET_S + LATENCY_S + jitter later; estimates at 50 Hz and setpoints at 100 Hz of
+    _truth on the process clock."""
+    from pymavlink.dialects.v20 import common as mavlink
+
+    from companion.recording import Recorder
+    from companion.service import load_service_settings
+    from estimator import NavState
+    from links import Chunk
+    from offboard import PilotCommand
+
+    _, table = load_service_settings()
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    rng = np.random.default_rng(4)
+    t_fc = np.arange(1.0, 6.0, 0.01)
+    with Recorder(path, {"config": table}) as rec:
+        hb = mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, 0, 0, 0).pack(mav)
+        rec.chunk(Chunk("fc", 1.0 + OFFSET_S, hb))
+        for k, t in enumerate(t_fc):
+            arrival = t + OFFSET_S + LATENCY_S + rng.exponential(0.003)
+            imu = mav.highres_imu_encode(int(round(t * 1e6)), 0.0, 0.0, -9.81, 0.0, 0.0, 0.0, 0, 0, 0, 0, 0, 0, 0, 0)
+            rec.chunk(Chunk("fc", arrival, imu.pack(mav)))
+            p, v, q, rates = _truth(t)
+            if k % 2 == 0:
+                rec.estimate(t + OFFSET_S, NavState(t=t + OFFSET_S, p=p, v=v, q=q, covariance=np.eye(15) * 1e-4))
+            rec.setpoint(PilotCommand(t + OFFSET_S, rates, 0.5, np.zeros(3), 8.0, "mpc", 1.0))
+
+
+def _fc_log(shift_s: float = 0.0):
+    """EKF2 and PX4's rate setpoints as a ULog holds them, on the FC clock (+ ``shift_s``:
+    a wrong alignment), positions in EKF2's own origin."""
+    from companion.sensorlog import Reference, Stream
+    from companion.ulog import FcLog
+
+    t_pos, t_att = np.arange(0.5, 6.5, 0.1), np.arange(0.5, 6.5, 0.02)
+    p, v, _, _ = _truth(t_pos)
+    _, _, q, _ = _truth(t_att)
+    t_sp = np.arange(1.003, 6.0, 0.01)  # PX4 logs a setpoint when it arrived
+    rates = _truth(t_sp - 0.003)[3]
+    ekf2 = Reference("EKF2", Stream(t_pos + shift_s, p - ORIGIN_SHIFT), Stream(t_pos + shift_s, v),
+                     Stream(t_att + shift_s, q), np.ones(len(t_pos), bool), in_frame=False)
+    return FcLog(ekf2, Stream(t_sp + shift_s, rates), None, Stream(t_sp + shift_s, _truth(t_sp)[3]))
+
+
+@pytest.fixture(scope="module")
+def synthetic_pair(tmp_path_factory):
+    from companion.fcalign import read_companion_side
+
+    path = tmp_path_factory.mktemp("pair") / "flight.mcap"
+    _synthetic_recording(path)
+    return path, read_companion_side(path)
+
+
+def test_alignment_recovers_the_clock_offset(synthetic_pair):
+    from companion.fcalign import align, format_alignment
+
+    _, side = synthetic_pair
+    s, series = align(side, _fc_log())
+    # The lower envelope of arrival − FC time: the offset plus the smallest delay seen.
+    assert s["ulog_clock_offset_s"] == pytest.approx(OFFSET_S + LATENCY_S, abs=0.002)
+    assert s["ulog_clock_samples"] == 500 and s["ulog_clock_resets"] == 0
+    assert s["ulog_overlap_s"] == pytest.approx(5.0, abs=0.05)
+    # Same motion on one time base: the differences are the map's few ms at 1 m/s.
+    assert s["ekf2_horizontal_rms_diff_m"] < 0.01 and s["ekf2_vertical_rms_diff_m"] < 0.01
+    assert s["ekf2_attitude_rms_diff_deg"] < 0.5
+    assert s["ekf2_origin_offset_m"] == pytest.approx(ORIGIN_SHIFT.tolist(), abs=0.01)
+    assert s["setpoint_rates_rms_diff_radps"] < 0.01 and s["px4_rate_tracking_rms_radps"] < 0.01
+    assert "FC clock → recording clock" in format_alignment({"ulog": "a", "recording": "b", **s})
+
+
+def test_misaligned_log_shows_up(synthetic_pair):
+    """The comparison is only as good as the time base: the same log 0.3 s off differs by
+    the motion in 0.3 s that no origin fit absorbs (0.2 m on this circle)."""
+    from companion.fcalign import align
+
+    _, side = synthetic_pair
+    s, _ = align(side, _fc_log(shift_s=0.3))
+    assert s["ekf2_horizontal_rms_diff_m"] > 0.1 and s["setpoint_rates_rms_diff_radps"] > 0.05
+
+
+@needs_log
+def test_inspect_cli_end_to_end(synthetic_pair):
+    """The real ULog beside the synthetic recording (no real pair exists): the command maps
+    the log's FC times (3.27-12.2 s) through the recording's clock (FC 1-6 s) and compares
+    where they overlap; a pair that does not overlap is a clear error."""
+    from companion.fcalign import align
+
+    path, side = synthetic_pair
+    rc, out, err = _cli("inspect", str(path), "--ulog", str(ULOG), "--json")
+    assert rc == 0, err
+    s = json.loads(out)
+    assert s["format"] == "mcap+ulog" and s["ulog_clock_offset_s"] == pytest.approx(OFFSET_S + LATENCY_S, abs=0.002)
+    assert s["ulog_overlap_s"] == pytest.approx(6.0 - 3.27, abs=0.05)
+    with pytest.raises(ValueError, match="do not overlap"):
+        align(side, _fc_log(shift_s=100.0))
