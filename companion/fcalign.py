@@ -163,10 +163,10 @@ def format_alignment(s: dict) -> str:
     fmt = lambda v, unit: "-" if v is None else f"{v:.3f} {unit}"
     lines = [
         f"{s['ulog']} beside {s['recording']}",
-        f"  FC clock → recording clock    offset {s['ulog_clock_offset_s']:.6f} s "
+        f"  {'FC clock → recording clock':34s}offset {s['ulog_clock_offset_s']:.6f} s "
         f"(spread {1e3 * s['ulog_clock_offset_spread_s']:.2f} ms over {s['ulog_clock_samples']} FC chunks, "
         f"{s['ulog_clock_resets']} resets)",
-        f"  overlap                       {s['ulog_overlap_s']:.2f} s, {s['recording_estimates']} companion estimates",
+        f"  {'overlap':34s}{s['ulog_overlap_s']:.2f} s, {s['recording_estimates']} companion estimates",
     ]
     rows = [("EKF2 vs companion: horizontal", "ekf2_horizontal_rms_diff_m", "m"),
             ("EKF2 vs companion: vertical", "ekf2_vertical_rms_diff_m", "m"),
@@ -174,7 +174,7 @@ def format_alignment(s: dict) -> str:
             ("EKF2 vs companion: attitude", "ekf2_attitude_rms_diff_deg", "°"),
             ("rate setpoint PX4 vs sent", "setpoint_rates_rms_diff_radps", "rad/s"),
             ("PX4 rate tracking", "px4_rate_tracking_rms_radps", "rad/s")]
-    lines += [f"  {label:30s}{fmt(s.get(key), unit)} RMS" for label, key, unit in rows]
+    lines += [f"  {label:34s}{fmt(s.get(key), unit)} RMS" for label, key, unit in rows]
     lines += [f"  written {p}" for p in s.get("plots", [])]
     return "\n".join(lines)
 

@@ -330,6 +330,11 @@ def summarize(log: SensorLog, run: LogRun, delay_s: float) -> dict:
         "fix_residual_rms_m": _rms(np.sum(run.fix_residual ** 2, axis=1)) if len(run.fix_residual) else None,
         **log.info,
     }
+    if run.aligned_t is None:
+        out["not_aligned_reason"] = (
+            "no GNSS fix in the log" if not log.fixes else
+            "no magnetometer sample (use_mag)" if run.config.use_mag and log.mag is None else
+            "the estimator's alignment conditions were never met (see its health)")
     have = np.flatnonzero(np.all(np.isfinite(run.p), axis=1))
     if len(have):
         out["final_position_m"] = run.p[have[-1]].tolist()
@@ -377,7 +382,8 @@ def format_log_result(r: dict) -> str:
             vals = [r.get(k) for k in keys]
             text = " / ".join("-" if v is None else f"{v:.3f}" for v in vals)
             lines.append(f"  {label:32s}{text} {unit}")
-    aligned = "never" if r["aligned_after_s"] is None else f"{r['aligned_after_s']:.2f} s after the log start"
+    aligned = (f"never: {r['not_aligned_reason']}" if r["aligned_after_s"] is None
+               else f"{r['aligned_after_s']:.2f} s after the log start")
     lines += [
         f"  {'aligned':32s}{aligned}",
         f"  {'fixes fused / rejected':32s}{r['fixes_fused']} / {r['fixes_rejected']} "
@@ -494,6 +500,8 @@ def run_log_estimate(args) -> dict:
     ``--preset``) over the log."""
     from .experiments import load_settings
 
+    if args.fault or args.compare:
+        raise ValueError("--fault and --compare are for the simulated flight, not a log")
     log = load_log(args)
     base = load_settings(args.config).estimator
     if args.preset:

@@ -60,6 +60,13 @@ def test_documented_columns_read_and_estimated(tmp_path):
     assert r["final_position_m"] == pytest.approx([1.0, 2.0, 0.5], abs=0.05)
     roll, pitch, yaw = r["final_rpy_deg"]
     assert abs(roll) < 1.0 and abs(pitch) < 1.0 and yaw == pytest.approx(HEADING_DEG, abs=2.0)
+    # Without fixes it never aligns, and says why.
+    imu_only = tmp_path / "imu.csv"
+    imu_only.write_text("\n".join(path.read_text().splitlines()[:50]).replace(",1.0,2.0,0.5,0.02,0.03,4", ",,,,,,"))
+    rc, out, err = _cli("estimate", "--csv", str(imu_only), "--json")
+    assert rc == 0, err
+    r = json.loads(out)
+    assert not r["aligned"] and r["not_aligned_reason"] == "no GNSS fix in the log"
     # The human table too.
     rc, out, _ = _cli("estimate", "--csv", str(path))
     assert rc == 0 and "fixes fused / rejected" in out and "divergences" in out

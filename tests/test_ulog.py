@@ -78,6 +78,21 @@ def test_frames_gravity_and_attitude_agree(log):
 
 
 @needs_log
+def test_vehicle_imu_deltas_become_rates():
+    """Without sensor_combined the integrated vehicle_imu deltas are divided by their dt:
+    the same specific force at rest (FLU, +g up) as sensor_combined."""
+    from pyulog import ULog
+
+    from companion.ulog import _imu
+
+    name, imu = _imu(ULog(str(ULOG), message_name_filter_list=["vehicle_imu"]))
+    assert name == "vehicle_imu" and len(imu) == 19
+    rest = imu.t < 4.5
+    assert imu.v[rest, 5].mean() == pytest.approx(9.76, abs=0.1)
+    assert np.all(np.abs(imu.v[rest, :3]) < 0.05)
+
+
+@needs_log
 def test_public_case_completes_without_divergence():
     r = _estimate()
     assert r["aligned"] and r["divergences"] == 0
