@@ -11,7 +11,7 @@ from sitl.virtual import add_vehicle_arguments
 from . import experiments, sweep
 from .config import ConfigError
 from .report import error_table, stats_table, to_json
-from .sensorlog import add_log_estimate_arguments, add_log_input_arguments
+from .logcommands import add_log_estimate_arguments, add_log_input_arguments
 
 
 def _experiment_args(p: argparse.ArgumentParser) -> None:
@@ -257,7 +257,8 @@ def main(argv: list[str] | None = None) -> int:
             title = f"{args.trajectory} mode {args.mode}, {args.controller}, state {args.state}, delay {args.delay} s"
             _print_result(result, args, title, ["tracking", "estimation"], benchmark)
         elif args.command == "estimate" and (args.ulog or args.csv):
-            from .sensorlog import format_log_result, run_log_estimate
+            from .logcommands import run_log_estimate
+            from .sensorlog import format_log_result
 
             result = run_log_estimate(args)
             print(to_json(result) if args.json else format_log_result(result))

@@ -254,7 +254,7 @@ def run_calibrate_mag(args) -> tuple[dict, str]:
     (``--recording``, ``--ulog``, ``--csv``) — its quality; returns the JSON result and the TOML table to store.
     ``mag_heading_rmse_deg_*`` (simulated only): heading error of the noise-free distorted
     sensor through a level turn, raw and calibrated."""
-    from .sensorlog import measured_mag_fields
+    from .logcommands import measured_mag_fields
 
     t0 = time.perf_counter()
     measured = measured_mag_fields(args)

@@ -43,8 +43,9 @@ class ClockMap:
 
 @dataclass(frozen=True)
 class CompanionSide:
-    """What the recording holds, on the process clock: estimates (p, v, q) and the body
-    rates the companion sent (FLU rad/s), with the FC clock map."""
+    """What the recording holds, on the process clock: estimates (p, v, q; none is
+    allowed) and the body rates the companion sent (FLU rad/s), with the FC clock map; and
+    the FC's gyro as received (HIGHRES_IMU, FLU rad/s) on the FC's own clock."""
 
     t: np.ndarray
     p: np.ndarray
@@ -52,6 +53,7 @@ class CompanionSide:
     q: np.ndarray
     setpoints: Stream
     clock: ClockMap
+    fc_gyro: Stream
 
 
 def read_companion_side(path: str | Path) -> CompanionSide:
@@ -63,26 +65,31 @@ def read_companion_side(path: str | Path) -> CompanionSide:
     if "config" not in meta:
         raise ValueError(f"{path}: no service configuration in this recording")
     decoder = make_decoders(settings_from_table(meta["config"], f"{path} (recorded configuration)"))["fc"]
-    fc_t, offsets, est, sp = [], [], [], []
+    fc_t, offsets, est, sp, gyro = [], [], [], [], []
     for r in read_recording(path):
         if isinstance(r, RawRecord) and r.link == "fc":
-            stamped = any(isinstance(m, (ImuSample, AttitudeSample)) for m in decoder.decode(r.t, r.data))
-            if stamped:
-                offsets.append(decoder.clock.offset)
-                fc_t.append(r.t - decoder.clock.offset)
+            decoded = decoder.decode(r.t, r.data)
+            if any(isinstance(m, (ImuSample, AttitudeSample)) for m in decoded):
+                offset = decoder.clock.offset
+                offsets.append(offset)
+                fc_t.append(r.t - offset)
+                # Back to the FC's clock: the decoder added the offset, subtracted the latency.
+                gyro += [(m.t + decoder.config.imu_latency_s - offset, m.gyro) for m in decoded
+                         if isinstance(m, ImuSample)]
         elif isinstance(r, EstimateRecord):
             est.append((r.t, r.p, r.v, r.q))
         elif isinstance(r, SetpointRecord):
             sp.append((r.t, r.body_rates))
     if not offsets:
         raise ValueError(f"{path}: no time-stamped FC message (HIGHRES_IMU, ATTITUDE...) in the recorded FC link")
-    if not est:
-        raise ValueError(f"{path}: no estimates recorded")
     offsets = _two_sided_envelope(np.array(fc_t), np.array(offsets), decoder.config.clock.window_s)
-    t, p, v, q = (np.array(x, dtype=float) for x in zip(*est))
+    t, p, v, q = (np.array(x, dtype=float).reshape(len(est), -1) for x in zip(*est)) if est else (
+        np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 4)))
+    t = t.reshape(-1)
     setpoints = Stream(np.array([s[0] for s in sp], dtype=float), np.array([s[1] for s in sp], dtype=float).reshape(-1, 3))
     return CompanionSide(t, p, v, q, setpoints,
-                         ClockMap(np.array(fc_t), offsets, decoder.clock.resets))
+                         ClockMap(np.array(fc_t), offsets, decoder.clock.resets),
+                         Stream(np.array([g[0] for g in gyro]), np.array([g[1] for g in gyro]).reshape(-1, 3)))
 
 
 def _two_sided_envelope(fc_t: np.ndarray, causal: np.ndarray, window_s: float) -> np.ndarray:
@@ -116,6 +123,29 @@ def _rms_diff(a: Stream, b: Stream, key: str) -> dict:
     return {key: float(np.sqrt(np.mean(np.sum(d * d, axis=1)))), f"{key}_samples": int(inside.sum())}
 
 
+LAG_SEARCH_S = 0.05
+
+
+def one_clock_check(received: Stream, logged: Stream) -> dict:
+    """Whether the FC's messages and its ULog share one clock: the gyro the recording
+    received against the ULog's at the same FC time shifted by a lag (±``LAG_SEARCH_S``,
+    1 ms steps); the lag of the best match should be 0 (``ulog_gyro_lag_ms``)."""
+    if len(received) < 10 or len(logged) < 10:
+        return {"ulog_gyro_lag_ms": None}
+    inside = (received.t > logged.t[0] + LAG_SEARCH_S) & (received.t < logged.t[-1] - LAG_SEARCH_S)
+    t, g = received.t[inside], received.v[inside]
+    if len(t) < 10:
+        return {"ulog_gyro_lag_ms": None}
+    lags = np.arange(-LAG_SEARCH_S, LAG_SEARCH_S + 1e-9, 0.001)
+    rms = [float(np.sqrt(np.mean(np.sum((g - np.column_stack(
+        [np.interp(t + lag, logged.t, logged.v[:, k]) for k in range(3)])) ** 2, axis=1)))) for lag in lags]
+    best = int(np.argmin(rms))
+    return {"ulog_gyro_lag_ms": round(1e3 * float(lags[best]), 3), "ulog_gyro_rms_diff_radps": rms[best],
+            "ulog_gyro_rms_diff_at_5ms_radps": max(rms[best - 5] if best >= 5 else 0.0,
+                                                   rms[best + 5] if best + 5 < len(rms) else 0.0),
+            "ulog_gyro_rms_radps": float(np.sqrt(np.mean(np.sum(g * g, axis=1)))), "ulog_gyro_samples": int(len(t))}
+
+
 def align(companion: CompanionSide, fc) -> tuple[dict, dict]:
     """``fc`` (a :class:`companion.ulog.FcLog`) on the recording's clock, compared with
     the companion; the flat summary and the series for plots."""
@@ -123,8 +153,9 @@ def align(companion: CompanionSide, fc) -> tuple[dict, dict]:
     ekf2: Reference = fc.ekf2
     ekf2 = dataclasses.replace(ekf2, pos=_mapped(ekf2.pos, clock), vel=_mapped(ekf2.vel, clock),
                                att=_mapped(ekf2.att, clock))
-    start = max(companion.t[0], ekf2.pos.t[0])
-    end = min(companion.t[-1], ekf2.pos.t[-1])
+    # Overlap on the recording's clock: of what the recording covers (its FC link) and the log.
+    start = max(clock.to_process(clock.fc_t[:1])[0], ekf2.pos.t[0])
+    end = min(clock.to_process(clock.fc_t[-1:])[0], ekf2.pos.t[-1])
     out = {
         "ulog_clock_offset_s": float(np.median(clock.offset)),
         "ulog_clock_offset_spread_s": float(np.ptp(clock.offset)),
@@ -136,6 +167,7 @@ def align(companion: CompanionSide, fc) -> tuple[dict, dict]:
     }
     if out["ulog_overlap_s"] <= 0.0:
         raise ValueError("the ULog and the recording do not overlap in time (another flight, or another FC boot?)")
+    out.update(one_clock_check(companion.fc_gyro, fc.gyro) if fc.gyro is not None else {"ulog_gyro_lag_ms": None})
     diff, series = compare(companion.t, companion.p, companion.v, companion.q, ekf2)
     out.update(diff)
     rates_sp = _mapped(fc.rates_setpoint, clock)
@@ -163,18 +195,22 @@ def format_alignment(s: dict) -> str:
     fmt = lambda v, unit: "-" if v is None else f"{v:.3f} {unit}"
     lines = [
         f"{s['ulog']} beside {s['recording']}",
-        f"  {'FC clock → recording clock':34s}offset {s['ulog_clock_offset_s']:.6f} s "
+        f"  {'FC clock → recording clock':38s}offset {s['ulog_clock_offset_s']:.6f} s "
         f"(spread {1e3 * s['ulog_clock_offset_spread_s']:.2f} ms over {s['ulog_clock_samples']} FC chunks, "
         f"{s['ulog_clock_resets']} resets)",
-        f"  {'overlap':34s}{s['ulog_overlap_s']:.2f} s, {s['recording_estimates']} companion estimates",
+        f"  {'overlap':38s}{s['ulog_overlap_s']:.2f} s, {s['recording_estimates']} companion estimates",
     ]
+    lag = s.get("ulog_gyro_lag_ms")
+    lines.append(f"  {'one clock (gyro received vs logged)':38s}" + ("-" if lag is None else
+                 f"best match at {lag:+.0f} ms lag, {s['ulog_gyro_rms_diff_radps']:.4f} rad/s RMS over "
+                 f"{s['ulog_gyro_samples']} samples"))
     rows = [("EKF2 vs companion: horizontal", "ekf2_horizontal_rms_diff_m", "m"),
             ("EKF2 vs companion: vertical", "ekf2_vertical_rms_diff_m", "m"),
             ("EKF2 vs companion: velocity", "ekf2_velocity_rms_diff_mps", "m/s"),
             ("EKF2 vs companion: attitude", "ekf2_attitude_rms_diff_deg", "°"),
             ("rate setpoint PX4 vs sent", "setpoint_rates_rms_diff_radps", "rad/s"),
             ("PX4 rate tracking", "px4_rate_tracking_rms_radps", "rad/s")]
-    lines += [f"  {label:34s}{fmt(s.get(key), unit)} RMS" for label, key, unit in rows]
+    lines += [f"  {label:38s}{fmt(s.get(key), unit)} RMS" for label, key, unit in rows]
     lines += [f"  written {p}" for p in s.get("plots", [])]
     return "\n".join(lines)
 
@@ -187,21 +223,21 @@ def write_align_plots(series: dict, out_dir: Path) -> list[Path]:
     plt = _pyplot()
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
-    fig, axes = plt.subplots(4, 1, figsize=(9, 10), sharex=True)
     if len(series.get("t_pos", ())):
+        fig, axes = plt.subplots(4, 1, figsize=(9, 10), sharex=True)
         for i, label in enumerate(("east (m)", "north (m)", "up (m)")):
             axes[i].plot(series["t_pos"], series["est_p"][:, i], "b-", lw=1, label="companion")
             axes[i].plot(series["t_pos"], series["ref_p"][:, i], "k--", lw=1, label="EKF2")
             axes[i].set_ylabel(label)
-    if len(series.get("t_att", ())):
-        axes[3].plot(series["t_att"], np.degrees(quat.angle_between(series["est_q"], series["ref_q"])), "r-", lw=1)
-    axes[3].set_ylabel("attitude diff (°)")
-    axes[0].legend(loc="upper right")
-    axes[-1].set_xlabel("recording time (s)")
-    fig.tight_layout()
-    written.append(out_dir / "ulog_estimates.png")
-    fig.savefig(written[-1], dpi=110)
-    plt.close(fig)
+        if len(series.get("t_att", ())):
+            axes[3].plot(series["t_att"], np.degrees(quat.angle_between(series["est_q"], series["ref_q"])), "r-", lw=1)
+        axes[3].set_ylabel("attitude diff (°)")
+        axes[0].legend(loc="upper right")
+        axes[-1].set_xlabel("recording time (s)")
+        fig.tight_layout()
+        written.append(out_dir / "ulog_estimates.png")
+        fig.savefig(written[-1], dpi=110)
+        plt.close(fig)
     if series.get("rates_sp_px4") is not None:
         fig, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
         for i, label in enumerate(("roll rate (rad/s)", "pitch rate (rad/s)", "yaw rate (rad/s)")):

@@ -200,12 +200,14 @@ def read_ulog(path: str | Path, mag_instance: int = 0) -> SensorLog:
 class FcLog:
     """What ``companion inspect --ulog`` lays beside a recording, on the FC clock (s):
     EKF2 (positions in EKF2's own local ENU frame), the rate setpoints PX4 tracked and the
-    rates it measured (body FLU, rad/s), the collective thrust setpoint (0-1, up)."""
+    rates it measured (body FLU, rad/s), the collective thrust setpoint (0-1, up), the raw
+    gyro (``sensor_combined``, FLU rad/s: the samples PX4 also sends as HIGHRES_IMU)."""
 
     ekf2: Reference
     rates_setpoint: Stream | None
     thrust_setpoint: Stream | None
     angular_velocity: Stream | None
+    gyro: Stream | None = None
 
 
 def read_fc_log(path: str | Path) -> FcLog:
@@ -221,7 +223,9 @@ def read_fc_log(path: str | Path) -> FcLog:
         thrust = Stream(t, -np.asarray(sp["thrust_body[2]"], dtype=float)[:, None])
     av = _topic(ulog, "vehicle_angular_velocity")
     omega = None if av is None else Stream(_seconds(av, "timestamp_sample"), frd_to_flu(_vec(av, "xyz[{}]")))
-    return FcLog(ekf2, rates, thrust, omega)
+    sc = _topic(ulog, "sensor_combined")
+    gyro = None if sc is None else Stream(_seconds(sc), frd_to_flu(_vec(sc, "gyro_rad[{}]")))
+    return FcLog(ekf2, rates, thrust, omega, gyro)
 
 
 def utc_offset_s(path: str | Path) -> float:

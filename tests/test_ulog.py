@@ -208,17 +208,19 @@ def _synthetic_recording(path: Path) -> None:
         rec.chunk(Chunk("fc", 1.0 + OFFSET_S, hb))
         for k, t in enumerate(t_fc):
             arrival = t + OFFSET_S + LATENCY_S + rng.exponential(0.003)
-            imu = mav.highres_imu_encode(int(round(t * 1e6)), 0.0, 0.0, -9.81, 0.0, 0.0, 0.0, 0, 0, 0, 0, 0, 0, 0, 0)
-            rec.chunk(Chunk("fc", arrival, imu.pack(mav)))
             p, v, q, rates = _truth(t)
+            imu = mav.highres_imu_encode(int(round(t * 1e6)), 0.0, 0.0, -9.81, rates[0], -rates[1], -rates[2],
+                                         0, 0, 0, 0, 0, 0, 0, 0)  # FRD
+            rec.chunk(Chunk("fc", arrival, imu.pack(mav)))
             if k % 2 == 0:
                 rec.estimate(t + OFFSET_S, NavState(t=t + OFFSET_S, p=p, v=v, q=q, covariance=np.eye(15) * 1e-4))
             rec.setpoint(PilotCommand(t + OFFSET_S, rates, 0.5, np.zeros(3), 8.0, "mpc", 1.0))
 
 
-def _fc_log(shift_s: float = 0.0):
-    """EKF2 and PX4's rate setpoints as a ULog holds them, on the FC clock (+ ``shift_s``:
-    a wrong alignment), positions in EKF2's own origin."""
+def _fc_log(shift_s: float = 0.0, gyro_shift_s: float = 0.0):
+    """EKF2, PX4's rate setpoints and its gyro at 250 Hz as a ULog holds them, on the FC
+    clock (+ ``shift_s``: a wrong alignment; + ``gyro_shift_s``: a log on another clock),
+    positions in EKF2's own origin."""
     from companion.sensorlog import Reference, Stream
     from companion.ulog import FcLog
 
@@ -229,7 +231,9 @@ def _fc_log(shift_s: float = 0.0):
     rates = _truth(t_sp - 0.003)[3]
     ekf2 = Reference("EKF2", Stream(t_pos + shift_s, p - ORIGIN_SHIFT), Stream(t_pos + shift_s, v),
                      Stream(t_att + shift_s, q), np.ones(len(t_pos), bool), in_frame=False)
-    return FcLog(ekf2, Stream(t_sp + shift_s, rates), None, Stream(t_sp + shift_s, _truth(t_sp)[3]))
+    t_imu = np.arange(0.5, 6.5, 0.004)
+    return FcLog(ekf2, Stream(t_sp + shift_s, rates), None, Stream(t_sp + shift_s, _truth(t_sp)[3]),
+                 Stream(t_imu + shift_s + gyro_shift_s, _truth(t_imu)[3]))
 
 
 @pytest.fixture(scope="module")
@@ -255,6 +259,8 @@ def test_alignment_recovers_the_clock_offset(synthetic_pair):
     assert s["ekf2_attitude_rms_diff_deg"] < 0.5
     assert s["ekf2_origin_offset_m"] == pytest.approx(ORIGIN_SHIFT.tolist(), abs=0.01)
     assert s["setpoint_rates_rms_diff_radps"] < 0.01 and s["px4_rate_tracking_rms_radps"] < 0.01
+    # HIGHRES_IMU time_usec and the ULog's timestamps: one clock, the gyro matches at lag 0.
+    assert s["ulog_gyro_lag_ms"] == 0.0 and s["ulog_gyro_rms_diff_radps"] < 1e-3
     assert "FC clock → recording clock" in format_alignment({"ulog": "a", "recording": "b", **s})
 
 
@@ -266,6 +272,9 @@ def test_misaligned_log_shows_up(synthetic_pair):
     _, side = synthetic_pair
     s, _ = align(side, _fc_log(shift_s=0.3))
     assert s["ekf2_horizontal_rms_diff_m"] > 0.1 and s["setpoint_rates_rms_diff_radps"] > 0.05
+    # A log whose stamps are 20 ms off the messages' is found out by the gyro match.
+    s, _ = align(side, _fc_log(gyro_shift_s=0.02))
+    assert s["ulog_gyro_lag_ms"] == pytest.approx(20.0, abs=1.0)
 
 
 @needs_log
@@ -283,3 +292,87 @@ def test_inspect_cli_end_to_end(synthetic_pair):
     assert s["ulog_overlap_s"] == pytest.approx(6.0 - 3.27, abs=0.05)
     with pytest.raises(ValueError, match="do not overlap"):
         align(side, _fc_log(shift_s=100.0))
+
+
+PX4_SITL = Path(__file__).resolve().parents[1] / ".." / "shared" / "px4-sitl"
+PX4_INSTANCE = 7  # ports 14547 (companion) / 14557 (GCS); instance 0 may be another test's
+
+
+def _px4_pair(tmp: Path, seconds: float = 8.0) -> tuple[Path, Path]:
+    """A real PX4 SITL (SIH) run, on the ground: its companion link recorded with the
+    project's Recorder (arrival-stamped raw MAVLink, as the service records it) until
+    ``seconds`` after "Ready for takeoff"; returns (recording, the ULog PX4 wrote: its
+    logger runs from boot in SITL)."""
+    import os
+    import signal
+    import socket
+    import subprocess
+    import time
+
+    from companion.recording import Recorder
+    from companion.service import load_service_settings
+    from links import Chunk
+
+    # PX4 calls its modules through px4-<name> links next to the binary; the shared copy
+    # holds them as plain files, so a private bin folder of real links is made here.
+    bin_dir = tmp / "bin"
+    bin_dir.mkdir()
+    for f in (PX4_SITL / "bin").iterdir():
+        if f.name == "px4-alias.sh":
+            (bin_dir / f.name).write_bytes(f.read_bytes())
+        elif f.name.startswith("px4"):
+            (bin_dir / f.name).symlink_to(PX4_SITL / "bin" / "px4")
+    work = tmp / "px4"
+    work.mkdir()
+    env = dict(os.environ, PATH=f"{bin_dir}:{os.environ['PATH']}", PX4_SIM_MODEL="sihsim_quadx",
+               PX4_SIMULATOR="sihsim")
+    log_out = work / "px4.out"
+    px4 = subprocess.Popen([str(bin_dir / "px4"), "-i", str(PX4_INSTANCE), "-d", str(PX4_SITL / "etc"), "-w", str(work)],
+                           stdout=log_out.open("w"), stderr=subprocess.STDOUT, start_new_session=True, env=env)
+    recording = tmp / "px4.mcap"
+    ready = False
+    try:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as comp:
+            comp.bind(("127.0.0.1", 14540 + PX4_INSTANCE))
+            comp.settimeout(0.05)
+            _, table = load_service_settings()
+            deadline = time.monotonic() + 40.0
+            with Recorder(recording, {"config": table}) as rec:
+                while time.monotonic() < deadline:
+                    try:
+                        data, _ = comp.recvfrom(65536)
+                        rec.chunk(Chunk("fc", time.monotonic(), data))
+                    except socket.timeout:
+                        pass
+                    if not ready and "Ready for takeoff" in log_out.read_text(errors="ignore"):
+                        ready, deadline = True, time.monotonic() + seconds
+    finally:
+        px4.send_signal(signal.SIGINT)
+        try:
+            px4.wait(5.0)
+        except subprocess.TimeoutExpired:
+            px4.kill()
+            px4.wait()
+    if not ready:
+        pytest.skip(f"PX4 SITL instance {PX4_INSTANCE} did not become ready: {log_out.read_text()[-300:]}")
+    ulogs = sorted(work.glob("log/**/*.ulg"))
+    assert ulogs, "PX4 wrote no ULog"
+    return recording, ulogs[-1]
+
+
+@pytest.mark.skipif(not (PX4_SITL / "bin" / "px4").is_file(), reason="../shared/px4-sitl is absent")
+def test_real_px4_sitl_log_beside_its_recorded_link(tmp_path):
+    """A real pair: PX4's ULog beside the recording of the MAVLink it sent. PX4 stamps
+    HIGHRES_IMU with the clock of its ULog: the received gyro matches the logged one at
+    0 ms lag (its noise makes the match sharp even at rest), and the log maps onto the
+    recording's clock."""
+    recording, ulog = _px4_pair(tmp_path)
+    rc, out, err = _cli("inspect", str(recording), "--ulog", str(ulog), "--json")
+    assert rc == 0, err
+    s = json.loads(out)
+    assert s["ulog_gyro_lag_ms"] == 0.0 and s["ulog_gyro_samples"] > 200
+    # The same samples: far closer than the signal, and 5 ms off is much worse.
+    assert s["ulog_gyro_rms_diff_radps"] < 0.2 * s["ulog_gyro_rms_radps"]
+    assert s["ulog_gyro_rms_diff_at_5ms_radps"] > 2.0 * s["ulog_gyro_rms_diff_radps"]
+    assert s["ulog_overlap_s"] > 5.0 and s["ulog_clock_resets"] == 0
+    assert s["px4_rate_tracking_rms_radps"] is not None
