@@ -360,13 +360,19 @@ def _px4_pair(tmp: Path, seconds: float = 8.0) -> tuple[Path, Path]:
     return recording, ulogs[-1]
 
 
-@pytest.mark.skipif(not (PX4_SITL / "bin" / "px4").is_file(), reason="../shared/px4-sitl is absent")
-def test_real_px4_sitl_log_beside_its_recorded_link(tmp_path):
+@pytest.fixture(scope="module")
+def px4_pair(tmp_path_factory):
+    if not (PX4_SITL / "bin" / "px4").is_file():
+        pytest.skip("../shared/px4-sitl is absent")
+    return _px4_pair(tmp_path_factory.mktemp("px4"))
+
+
+def test_real_px4_sitl_log_beside_its_recorded_link(px4_pair):
     """A real pair: PX4's ULog beside the recording of the MAVLink it sent. PX4 stamps
     HIGHRES_IMU with the clock of its ULog: the received gyro matches the logged one at
     0 ms lag (its noise makes the match sharp even at rest), and the log maps onto the
     recording's clock."""
-    recording, ulog = _px4_pair(tmp_path)
+    recording, ulog = px4_pair
     rc, out, err = _cli("inspect", str(recording), "--ulog", str(ulog), "--json")
     assert rc == 0, err
     s = json.loads(out)
@@ -376,3 +382,15 @@ def test_real_px4_sitl_log_beside_its_recorded_link(tmp_path):
     assert s["ulog_gyro_rms_diff_at_5ms_radps"] > 2.0 * s["ulog_gyro_rms_diff_radps"]
     assert s["ulog_overlap_s"] > 5.0 and s["ulog_clock_resets"] == 0
     assert s["px4_rate_tracking_rms_radps"] is not None
+
+
+def test_real_px4_sitl_log_estimated_beside_ekf2(px4_pair):
+    """A current PX4 log (``latitude_deg``-style GNSS fields, EKF2 with a geodetic origin):
+    compared in one frame, no origin fitted."""
+    _, ulog = px4_pair
+    rc, out, err = _cli("estimate", "--ulog", str(ulog), "--json")
+    assert rc == 0, err
+    r = json.loads(out)
+    assert r["ekf2_origin"] == "reference point" and r["ekf2_xy_valid_fraction"] > 0.5
+    assert r["aligned"] and r["divergences"] == 0 and r["fixes_fused"] > 20
+    assert r["ekf2_horizontal_rms_diff_m"] < 1.0 and r["ekf2_roll_rms_diff_deg"] < 1.0
