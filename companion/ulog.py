@@ -1,22 +1,25 @@
 """PX4 ULog in: sensors for the estimator, the FC's EKF2 and setpoints beside it (pyulog).
 
-Topics (the first present with data wins, except where the one with more samples does):
-IMU ``sensor_combined`` or ``vehicle_imu`` (the more samples; ``vehicle_imu`` holds
-integrated deltas, divided by their dt), GNSS ``vehicle_gps_position`` or ``sensor_gps``
-(the more samples), magnetometer ``vehicle_magnetometer`` (calibrated) or ``sensor_mag``
-(raw), FC attitude and EKF2 ``vehicle_attitude``, ``vehicle_local_position``. PX4 (NED world,
-FRD body) is converted by :mod:`links.frames`. Times: the log's own clock (FC boot, µs → s).
+Topics: IMU ``sensor_combined`` or ``vehicle_imu`` and GNSS ``vehicle_gps_position`` or
+``sensor_gps`` (of each pair the one logged with more samples; ``vehicle_imu`` holds
+integrated deltas, divided by their dt), magnetometer ``vehicle_magnetometer`` (calibrated;
+else the raw ``sensor_mag``, which ``calibrate-mag`` always takes), FC attitude and EKF2
+``vehicle_attitude``, ``vehicle_local_position``; for ``inspect --ulog`` also
+``vehicle_rates_setpoint`` and ``vehicle_angular_velocity``. PX4 (NED world, FRD body) is
+converted by :mod:`links.frames`. Times: the log's own clock (FC boot, µs → s). A log
+without a field this reads (another PX4 version's layout) is a ValueError naming it.
 
 GNSS: σ from the receiver's own ``eph`` (horizontal, per axis) / ``epv`` and speed accuracy
 ``s_variance_m_s`` (a 1-σ in m/s despite its name), ``fix_type`` mapped to
 :class:`~estimator.FixQuality`. PX4 stamps a fix when its message is parsed; the receiver
 measured it ``EKF2_GPS_DELAY`` earlier (the log's parameter, as EKF2 itself assumes), so a
 fix is valid at ``timestamp − EKF2_GPS_DELAY`` and reached the FC at ``timestamp``.
-Heights: ``alt`` (AMSL) — EKF2's origin ``ref_alt`` is AMSL too.
+Heights: AMSL (``alt``, ``altitude_msl_m``) — EKF2's origin ``ref_alt`` is AMSL too.
 """
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,8 +32,7 @@ from links.frames import frd_to_flu, ned_to_enu, q_ned_frd_to_enu_flu
 from .sensorlog import Reference, SensorLog, Stream, local_frame_and_fixes
 
 TOPICS = ("sensor_combined", "vehicle_imu", "vehicle_gps_position", "sensor_gps", "vehicle_magnetometer", "sensor_mag",
-          "vehicle_attitude", "vehicle_local_position", "vehicle_rates_setpoint", "vehicle_angular_velocity",
-          "vehicle_attitude_setpoint", "vehicle_local_position_setpoint", "trajectory_setpoint")
+          "vehicle_attitude", "vehicle_local_position", "vehicle_rates_setpoint", "vehicle_angular_velocity")
 
 PX4_FIX_QUALITY = {2: FixQuality.SINGLE, 3: FixQuality.SINGLE, 4: FixQuality.DGPS, 5: FixQuality.RTK_FLOAT,
                    6: FixQuality.RTK_FIXED, 8: FixQuality.DEAD_RECKONING}
@@ -49,6 +51,19 @@ def open_ulog(path: str | Path):
         return ULog(str(path), message_name_filter_list=list(TOPICS))
     except Exception as e:  # pyulog raises bare Exceptions on bad headers
         raise ValueError(f"{path}: not a readable ULog ({e})") from e
+
+
+def _fields_named(read):
+    """A topic without a field ``read(path, ...)`` expects: a ValueError naming the field."""
+
+    @functools.wraps(read)
+    def wrapped(path, *args, **kwargs):
+        try:
+            return read(path, *args, **kwargs)
+        except KeyError as e:
+            raise ValueError(f"{path}: a logged topic lacks the field {e} (a PX4 layout this reader does not know)") from e
+
+    return wrapped
 
 
 def _topic(ulog, name: str, instance: int = 0) -> dict | None:
@@ -111,7 +126,7 @@ def declination_rad(ulog) -> float | None:
     return math.radians(value)
 
 
-def _gnss(ulog, frame=None):
+def _gnss(ulog):
     name, d = _largest(ulog, "vehicle_gps_position", "sensor_gps")
     if d is None:
         return None, None, (), np.zeros(0)
@@ -122,8 +137,8 @@ def _gnss(ulog, frame=None):
     vel = np.column_stack([d["vel_e_m_s"], d["vel_n_m_s"]]).astype(float)
     vel[np.asarray(d["vel_ned_valid"]) == 0] = np.nan
     frame, fixes, rows = local_frame_and_fixes(t, _lla_deg(d), np.column_stack([eph, eph, epv]), quality, vel,
-                                         np.asarray(d["s_variance_m_s"], float), np.asarray(d["satellites_used"]),
-                                         frame=frame)
+                                               np.asarray(d["s_variance_m_s"], float),
+                                               np.asarray(d["satellites_used"]))
     return name, frame, fixes, arrival[rows]
 
 
@@ -139,6 +154,7 @@ def _mag(ulog, raw: bool, instance: int) -> tuple[str | None, Stream | None]:
     return None, None
 
 
+@_fields_named
 def mag_fields(path: str | Path, instance: int = 0) -> np.ndarray:
     """Raw (uncalibrated: ``sensor_mag``) magnetometer samples (N, 3), body FLU, Gauss, for
     ``calibrate-mag``."""
@@ -181,6 +197,7 @@ def ekf2_reference(ulog, frame=None) -> Reference | None:
                      np.asarray(d["xy_valid"])[keep] != 0, in_frame)
 
 
+@_fields_named
 def read_ulog(path: str | Path, mag_instance: int = 0) -> SensorLog:
     """A ULog as a :class:`~companion.sensorlog.SensorLog` with EKF2 as its reference."""
     ulog = open_ulog(path)
@@ -210,6 +227,7 @@ class FcLog:
     gyro: Stream | None = None
 
 
+@_fields_named
 def read_fc_log(path: str | Path) -> FcLog:
     ulog = open_ulog(path)
     ekf2 = ekf2_reference(ulog)

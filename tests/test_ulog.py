@@ -394,3 +394,16 @@ def test_real_px4_sitl_log_estimated_beside_ekf2(px4_pair):
     assert r["ekf2_origin"] == "reference point" and r["ekf2_xy_valid_fraction"] > 0.5
     assert r["aligned"] and r["divergences"] == 0 and r["fixes_fused"] > 20
     assert r["ekf2_horizontal_rms_diff_m"] < 1.0 and r["ekf2_roll_rms_diff_deg"] < 1.0
+
+
+@needs_log
+def test_second_magnetometer_instance_and_unknown_layouts(log, monkeypatch):
+    from companion import ulog as ulog_module
+
+    other = ulog_module.read_ulog(ULOG, mag_instance=1)
+    assert len(other.mag) == 19 and not np.allclose(other.mag.v[0], log.mag.v[0])
+    # A layout without a field it reads: an error naming the field, no traceback.
+    real = ulog_module._lla_deg
+    monkeypatch.setattr(ulog_module, "_lla_deg", lambda d: real({k: v for k, v in d.items() if k != "lat"}))
+    rc, _, err = _cli("estimate", "--ulog", str(ULOG))
+    assert rc == 2 and "lacks the field 'lat'" in err
