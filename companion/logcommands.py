@@ -11,8 +11,9 @@ import numpy as np
 
 from .sensorlog import SensorLog, estimate_log
 
-def add_log_input_arguments(p) -> None:
-    """``--ulog`` / ``--csv`` (+ ``--columns``, ``--mag-instance``): a real log as input."""
+def add_log_input_arguments(p):
+    """``--ulog`` / ``--csv`` (+ ``--columns``, ``--mag-instance``): a real log as input;
+    returns their argument group."""
     g = p.add_argument_group("real logs")
     g.add_argument("--ulog", type=Path, default=None, metavar="FLIGHT.ulg", help="a PX4 ULog")
     g.add_argument("--csv", type=Path, default=None, metavar="FILE.csv",
@@ -20,15 +21,16 @@ def add_log_input_arguments(p) -> None:
     g.add_argument("--columns", action="append", default=[], metavar="NAME=HEADER[*SCALE],...",
                    help="CSV column mapping, or a named one: xsens_dot, ansfl_imu")
     g.add_argument("--mag-instance", type=int, default=0, help="ULog magnetometer instance")
+    return g
 
 
 def add_log_estimate_arguments(p) -> None:
     """``companion estimate`` over a real log (its ``--delay``, ``--plot``, ``--json``,
     ``--config``, ``--preset`` apply too)."""
-    add_log_input_arguments(p)
-    p.add_argument("--nmea", type=Path, default=None, metavar="FILE",
+    g = add_log_input_arguments(p)
+    g.add_argument("--nmea", type=Path, default=None, metavar="FILE",
                    help="with --ulog: GNSS from this NMEA capture instead of the log's (placed by UTC)")
-    p.add_argument("--mag-declination", type=float, default=None, metavar="DEG",
+    g.add_argument("--mag-declination", type=float, default=None, metavar="DEG",
                    help="magnetic declination, east positive (default: the log's, else the config's)")
 
 
