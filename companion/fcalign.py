@@ -7,7 +7,9 @@ of the ULog's timestamps. The recorded configuration's FC decoder is run over th
 bytes again; its clock map (``links.FcClock``: lower envelope of arrival − FC time) gives,
 chunk by chunk, the offset process time − FC time (taken over the window on both sides, as
 only an after-the-fact analysis can). ULog times are mapped with that offset interpolated
-over FC time (it moves only by the clocks' drift and the map's resets).
+over FC time (it moves only by the clocks' drift); an FC reboot or clock jump (the map's
+reset) starts a new stretch, and the ULog, one boot, is mapped through the stretch that
+covers its FC times most.
 
 Then PX4's EKF2 (``vehicle_local_position``, ``vehicle_attitude``) is compared with the
 companion's recorded estimates (the ``ekf2_*`` keys of :func:`companion.sensorlog.compare`),
@@ -31,11 +33,13 @@ from .sensorlog import Reference, Stream, compare
 
 @dataclass(frozen=True)
 class ClockMap:
-    """Process time = FC time + ``offset`` at FC time ``fc_t`` (both (N,), s)."""
+    """Process time = FC time + ``offset`` at FC time ``fc_t`` (both (N,), s), for one
+    stretch of the FC's clock (between the map's resets: an FC reboot or a clock jump),
+    with the FC's gyro as received in it (HIGHRES_IMU, FLU rad/s) on the FC's clock."""
 
     fc_t: np.ndarray
     offset: np.ndarray
-    resets: int
+    fc_gyro: Stream
 
     def to_process(self, t_fc: np.ndarray) -> np.ndarray:
         return np.asarray(t_fc, dtype=float) + np.interp(t_fc, self.fc_t, self.offset)
@@ -44,16 +48,15 @@ class ClockMap:
 @dataclass(frozen=True)
 class CompanionSide:
     """What the recording holds, on the process clock: estimates (p, v, q; none is
-    allowed) and the body rates the companion sent (FLU rad/s), with the FC clock map; and
-    the FC's gyro as received (HIGHRES_IMU, FLU rad/s) on the FC's own clock."""
+    allowed) and the body rates the companion sent (FLU rad/s), with the FC clock map of
+    each stretch of the FC's clock."""
 
     t: np.ndarray
     p: np.ndarray
     v: np.ndarray
     q: np.ndarray
     setpoints: Stream
-    clock: ClockMap
-    fc_gyro: Stream
+    clocks: tuple[ClockMap, ...]
 
 
 def read_companion_side(path: str | Path) -> CompanionSide:
@@ -65,7 +68,7 @@ def read_companion_side(path: str | Path) -> CompanionSide:
     if "config" not in meta:
         raise ValueError(f"{path}: no service configuration in this recording")
     decoder = make_decoders(settings_from_table(meta["config"], f"{path} (recorded configuration)"))["fc"]
-    fc_t, offsets, est, sp, gyro = [], [], [], [], []
+    fc_t, offsets, stretch, est, sp, gyro = [], [], [], [], [], []
     for r in read_recording(path):
         if isinstance(r, RawRecord) and r.link == "fc":
             decoded = decoder.decode(r.t, r.data)
@@ -73,23 +76,29 @@ def read_companion_side(path: str | Path) -> CompanionSide:
                 offset = decoder.clock.offset
                 offsets.append(offset)
                 fc_t.append(r.t - offset)
+                stretch.append(decoder.clock.resets)
                 # Back to the FC's clock: the decoder added the offset, subtracted the latency.
-                gyro += [(m.t + decoder.config.imu_latency_s - offset, m.gyro) for m in decoded
-                         if isinstance(m, ImuSample)]
+                gyro += [(decoder.clock.resets, m.t + decoder.config.imu_latency_s - offset, m.gyro)
+                         for m in decoded if isinstance(m, ImuSample)]
         elif isinstance(r, EstimateRecord):
             est.append((r.t, r.p, r.v, r.q))
         elif isinstance(r, SetpointRecord):
             sp.append((r.t, r.body_rates))
     if not offsets:
         raise ValueError(f"{path}: no time-stamped FC message (HIGHRES_IMU, ATTITUDE...) in the recorded FC link")
-    offsets = _two_sided_envelope(np.array(fc_t), np.array(offsets), decoder.config.clock.window_s)
+    fc_t, offsets, stretch = np.array(fc_t), np.array(offsets), np.array(stretch)
+    clocks = []
+    for k in np.unique(stretch):
+        rows = stretch == k
+        g = [(tg, w) for kg, tg, w in gyro if kg == k]
+        envelope = _two_sided_envelope(fc_t[rows], offsets[rows], decoder.config.clock.window_s)
+        clocks.append(ClockMap(fc_t[rows], envelope,
+                               Stream(np.array([x[0] for x in g]), np.array([x[1] for x in g]).reshape(-1, 3))))
     t, p, v, q = (np.array(x, dtype=float).reshape(len(est), -1) for x in zip(*est)) if est else (
         np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 4)))
     t = t.reshape(-1)
     setpoints = Stream(np.array([s[0] for s in sp], dtype=float), np.array([s[1] for s in sp], dtype=float).reshape(-1, 3))
-    return CompanionSide(t, p, v, q, setpoints,
-                         ClockMap(np.array(fc_t), offsets, decoder.clock.resets),
-                         Stream(np.array([g[0] for g in gyro]), np.array([g[1] for g in gyro]).reshape(-1, 3)))
+    return CompanionSide(t, p, v, q, setpoints, tuple(clocks))
 
 
 def _two_sided_envelope(fc_t: np.ndarray, causal: np.ndarray, window_s: float) -> np.ndarray:
@@ -149,7 +158,11 @@ def one_clock_check(received: Stream, logged: Stream) -> dict:
 def align(companion: CompanionSide, fc) -> tuple[dict, dict]:
     """``fc`` (a :class:`companion.ulog.FcLog`) on the recording's clock, compared with
     the companion; the flat summary and the series for plots."""
-    clock = companion.clock
+    # The ULog is one FC boot: the stretch of the recording's FC clock that covers it most.
+    span = (fc.ekf2.pos.t[0], fc.ekf2.pos.t[-1])
+    covered = [min(span[1], c.fc_t[-1]) - max(span[0], c.fc_t[0]) for c in companion.clocks]
+    stretch = int(np.argmax(covered))
+    clock = companion.clocks[stretch]
     ekf2: Reference = fc.ekf2
     ekf2 = dataclasses.replace(ekf2, pos=_mapped(ekf2.pos, clock), vel=_mapped(ekf2.vel, clock),
                                att=_mapped(ekf2.att, clock))
@@ -160,14 +173,15 @@ def align(companion: CompanionSide, fc) -> tuple[dict, dict]:
         "ulog_clock_offset_s": float(np.median(clock.offset)),
         "ulog_clock_offset_spread_s": float(np.ptp(clock.offset)),
         "ulog_clock_samples": len(clock.offset),
-        "ulog_clock_resets": clock.resets,
+        "ulog_clock_stretches": len(companion.clocks),
+        "ulog_clock_stretch": stretch,
         "ulog_fc_time_covered_s": [float(clock.fc_t[0]), float(clock.fc_t[-1])],
         "ulog_overlap_s": max(0.0, float(end - start)),
         "recording_estimates": len(companion.t),
     }
     if out["ulog_overlap_s"] <= 0.0:
         raise ValueError("the ULog and the recording do not overlap in time (another flight, or another FC boot?)")
-    out.update(one_clock_check(companion.fc_gyro, fc.gyro) if fc.gyro is not None else {"ulog_gyro_lag_ms": None})
+    out.update(one_clock_check(clock.fc_gyro, fc.gyro) if fc.gyro is not None else {"ulog_gyro_lag_ms": None})
     diff, series = compare(companion.t, companion.p, companion.v, companion.q, ekf2)
     out.update(diff)
     rates_sp = _mapped(fc.rates_setpoint, clock)
@@ -197,7 +211,7 @@ def format_alignment(s: dict) -> str:
         f"{s['ulog']} beside {s['recording']}",
         f"  {'FC clock → recording clock':38s}offset {s['ulog_clock_offset_s']:.6f} s "
         f"(spread {1e3 * s['ulog_clock_offset_spread_s']:.2f} ms over {s['ulog_clock_samples']} FC chunks, "
-        f"{s['ulog_clock_resets']} resets)",
+        f"stretch {s['ulog_clock_stretch'] + 1} of {s['ulog_clock_stretches']} of the FC clock)",
         f"  {'overlap':38s}{s['ulog_overlap_s']:.2f} s, {s['recording_estimates']} companion estimates",
     ]
     lag = s.get("ulog_gyro_lag_ms")

@@ -187,10 +187,11 @@ def _truth(t_fc: np.ndarray):
     return p, v, q, rates
 
 
-def _synthetic_recording(path: Path) -> None:
+def _synthetic_recording(path: Path, reboot: bool = False) -> None:
     """FC bytes (HEARTBEAT, HIGHRES_IMU at 100 Hz from FC time 1 s to 6 s) arriving
     OFFSET_S + LATENCY_S + jitter later; estimates at 50 Hz and setpoints at 100 Hz of
-    _truth on the process clock."""
+    _truth on the process clock. ``reboot``: 2 s of an earlier FC boot (FC time 100-102 s)
+    recorded before."""
     from pymavlink.dialects.v20 import common as mavlink
 
     from companion.recording import Recorder
@@ -206,6 +207,10 @@ def _synthetic_recording(path: Path) -> None:
     with Recorder(path, {"config": table}) as rec:
         hb = mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, 0, 0, 0).pack(mav)
         rec.chunk(Chunk("fc", 1.0 + OFFSET_S, hb))
+        for k in range(200 if reboot else 0):
+            old = mav.highres_imu_encode(int(100e6) + 10_000 * k, 0.0, 0.0, -9.81, 0.0, 0.0, 0.0,
+                                         0, 0, 0, 0, 0, 0, 0, 0)
+            rec.chunk(Chunk("fc", OFFSET_S - 2.5 + 0.01 * k, old.pack(mav)))
         for k, t in enumerate(t_fc):
             arrival = t + OFFSET_S + LATENCY_S + rng.exponential(0.003)
             p, v, q, rates = _truth(t)
@@ -252,7 +257,7 @@ def test_alignment_recovers_the_clock_offset(synthetic_pair):
     s, series = align(side, _fc_log())
     # The lower envelope of arrival − FC time: the offset plus the smallest delay seen.
     assert s["ulog_clock_offset_s"] == pytest.approx(OFFSET_S + LATENCY_S, abs=0.002)
-    assert s["ulog_clock_samples"] == 500 and s["ulog_clock_resets"] == 0
+    assert s["ulog_clock_samples"] == 500 and s["ulog_clock_stretches"] == 1
     assert s["ulog_overlap_s"] == pytest.approx(5.0, abs=0.05)
     # Same motion on one time base: the differences are the map's few ms at 1 m/s.
     assert s["ekf2_horizontal_rms_diff_m"] < 0.01 and s["ekf2_vertical_rms_diff_m"] < 0.01
@@ -275,6 +280,19 @@ def test_misaligned_log_shows_up(synthetic_pair):
     # A log whose stamps are 20 ms off the messages' is found out by the gyro match.
     s, _ = align(side, _fc_log(gyro_shift_s=0.02))
     assert s["ulog_gyro_lag_ms"] == pytest.approx(20.0, abs=1.0)
+
+
+def test_alignment_through_an_fc_reboot(tmp_path):
+    """A recording that spans an FC reboot holds two stretches of FC clock; the ULog (one
+    boot) is mapped through the one that covers it."""
+    from companion.fcalign import align, read_companion_side
+
+    path = tmp_path / "reboot.mcap"
+    _synthetic_recording(path, reboot=True)
+    s, _ = align(read_companion_side(path), _fc_log())
+    assert s["ulog_clock_stretches"] == 2 and s["ulog_clock_stretch"] == 1
+    assert s["ulog_clock_offset_s"] == pytest.approx(OFFSET_S + LATENCY_S, abs=0.002)
+    assert s["ekf2_horizontal_rms_diff_m"] < 0.01 and s["ulog_gyro_lag_ms"] == 0.0
 
 
 @needs_log
@@ -380,7 +398,7 @@ def test_real_px4_sitl_log_beside_its_recorded_link(px4_pair):
     # The same samples: far closer than the signal, and 5 ms off is much worse.
     assert s["ulog_gyro_rms_diff_radps"] < 0.2 * s["ulog_gyro_rms_radps"]
     assert s["ulog_gyro_rms_diff_at_5ms_radps"] > 2.0 * s["ulog_gyro_rms_diff_radps"]
-    assert s["ulog_overlap_s"] > 5.0 and s["ulog_clock_resets"] == 0
+    assert s["ulog_overlap_s"] > 5.0 and s["ulog_clock_stretches"] == 1
     assert s["px4_rate_tracking_rms_radps"] is not None
 
 
