@@ -382,6 +382,9 @@ def format_log_result(r: dict) -> str:
             vals = [r.get(k) for k in keys]
             text = " / ".join("-" if v is None else f"{v:.3f}" for v in vals)
             lines.append(f"  {label:32s}{text} {unit}")
+        if r.get("ekf2_yaw_mean_diff_deg") is not None:
+            lines.append(f"  {'yaw mean diff':32s}{r['ekf2_yaw_mean_diff_deg']:+.2f} ° "
+                         "(a constant offset is usually a different magnetic declination)")
     aligned = (f"never: {r['not_aligned_reason']}" if r["aligned_after_s"] is None
                else f"{r['aligned_after_s']:.2f} s after the log start")
     lines += [
