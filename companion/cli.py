@@ -10,6 +10,7 @@ from pathlib import Path
 from . import cliargs as ca
 from .config import SITE_DIR, ConfigError
 from .report import error_table, stats_table, to_json
+from .logcommands import add_log_estimate_arguments, add_log_input_arguments
 
 # Commands that need the simulator (the `[sim]` extra); the others never import it, so the
 # vehicle's install (`pip install .`) runs `run`, `trajectory`, `inspect`, `replay`, `ground`.
@@ -59,6 +60,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p = sub.add_parser("estimate", help="open-loop estimation experiment (thesis 5.4)")
     _experiment_args(p)
     p.add_argument("--compare", action="store_true", help="with --delay: also run it uncompensated and report both")
+    add_log_estimate_arguments(p)
 
     p = sub.add_parser("calibrate-mag", help="magnetometer hard/soft-iron calibration (TOML for --config)")
     p.add_argument("--simulate", action="store_true", help="fit a simulated calibration dance")
@@ -71,6 +73,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--config", action="append", default=[], type=ca.input_file, help="extra TOML merged over the defaults")
     p.add_argument("--out", type=ca.output_file, default=None, metavar="FILE", help="write the [estimator.mag_calibration] TOML here")
     p.add_argument("--json", action="store_true")
+    add_log_input_arguments(p)
 
     p = sub.add_parser("identify-thrust", help="thrust model (hover throttle, curve) from a flight (TOML for --config)")
     p.add_argument("--simulate", action="store_true", help="fly the simulated identification flight (the only input so far)")
@@ -137,6 +140,9 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p = sub.add_parser("inspect", help="summary of a capture: NMEA log, MAVLink tlog, recording")
     p.add_argument("path", type=ca.input_file)
     p.add_argument("--json", action="store_true")
+    p.add_argument("--ulog", type=ca.input_file, default=None, metavar="FLIGHT.ulg",
+                   help="with a recording: the FC's ULog beside it on one time base (EKF2, setpoints)")
+    p.add_argument("--plot", type=Path, default=None, metavar="DIR", help="with --ulog: write PNG plots here")
 
     p = sub.add_parser("replay", help="the estimator over a recording, compared with the recorded estimates")
     p.add_argument("path", type=ca.input_file)
@@ -306,6 +312,13 @@ def _dispatch(args) -> int:
             # a failed experiment whatever was printed (a fault's failsafe is its result).
             failed = result.get("crashed") or not (result.get("completed") or args.fault)
             return 1 if failed else 0
+        if args.ulog or args.csv:
+            from .logcommands import run_log_estimate
+            from .sensorlog import format_log_result
+
+            result = run_log_estimate(args)
+            print(to_json(result) if args.json else format_log_result(result))
+            return 0
         result = experiments.run_estimate(args)
         _print_result(result, args, f"{args.trajectory} mode {args.mode}, delay {args.delay} s", ["estimation"])
     elif args.command == "calibrate-mag":
@@ -330,6 +343,11 @@ def _dispatch(args) -> int:
         from .loopback import run_sitl_command
 
         return run_sitl_command(args)
+    elif args.command == "inspect" and args.ulog is not None:
+        from .fcalign import format_alignment, inspect_with_ulog
+
+        summary = inspect_with_ulog(args.path, args.ulog, args.plot)
+        print(to_json(summary) if args.json else format_alignment(summary))
     elif args.command == "inspect":
         from .inspect import format_inspect, inspect_path
 
