@@ -5,11 +5,16 @@ from . import frames
 from .base import Chunk, Clock, Decoder, Sink
 from .fc import FcLink, FcLinkConfig
 from .fc_connection import MavlinkEndpoint, parse_connection
-from .fc_decoder import (
-    PAYLOAD_LIMITS, PX4_MODES, PX4_UNSIGNED_ALLOWED, CommandAck, FcClock, FcClockConfig, FcDecoder, FcDecoderConfig,
-    FcLocalPosition, FcStatus, FcText, SigningKeyError, SigningVerifier, advance_signing, enable_signing,
-    load_signing_key, px4_custom_mode, px4_mode_name, signing_timestamp,
+from .clockmap import ClockMap, ClockMapConfig
+from .fc_decoder import FcDecoder, FcDecoderConfig
+from .fc_messages import CommandAck, FcLocalPosition, FcStatus, FcText, TimesyncRequest
+from .mavlink_framing import PAYLOAD_LIMITS, MavlinkFramer
+from .px4 import PX4_MODES, px4_custom_mode, px4_mode_name
+from .signing import (
+    PX4_UNSIGNED_ALLOWED, SigningKeyError, SigningVerifier, advance_signing, enable_signing, load_signing_key,
+    signing_timestamp,
 )
+from .timesync import FcClock, FcClockConfig, TimeSync, TimesyncConfig
 from .mag import AXES, MagDecoder, MagDecoderConfig, encode_mag_line
 from .nmea import (
     NOMINAL_SIGMA_M, GnssDecoder, GnssDecoderConfig, NmeaFramer, encode_gnss_epoch, encode_sentence, nmea_checksum,
@@ -23,6 +28,7 @@ from .telemetry import (
 
 __all__ = [
     "frames", "Chunk", "Clock", "Decoder", "Sink",
+    "ClockMap", "ClockMapConfig", "MavlinkFramer", "TimeSync", "TimesyncConfig", "TimesyncRequest",
     "FcLink", "FcLinkConfig", "MavlinkEndpoint", "parse_connection", "PAYLOAD_LIMITS", "PX4_UNSIGNED_ALLOWED",
     "SigningKeyError", "SigningVerifier", "advance_signing", "enable_signing", "load_signing_key", "signing_timestamp",
     "PX4_MODES", "CommandAck", "FcClock",

@@ -39,10 +39,10 @@ from estimator.measurements import AttitudeSample, ImuSample
 
 from .base import Chunk, Clock, Sink
 from .fc_connection import MavlinkEndpoint, parse_connection
-from .fc_decoder import (
-    PX4_MODES, CommandAck, FcDecoder, FcDecoderConfig, FcStatus, advance_signing, enable_signing, load_signing_key,
-    signing_timestamp,
-)
+from .fc_decoder import FcDecoder, FcDecoderConfig
+from .fc_messages import CommandAck, FcStatus, TimesyncRequest
+from .px4 import PX4_MODES
+from .signing import advance_signing, enable_signing, load_signing_key, signing_timestamp
 from .frames import flu_to_frd
 
 _log = logging.getLogger(__name__)

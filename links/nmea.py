@@ -22,7 +22,7 @@ import pynmea2
 from estimator.geodesy import LocalFrame, geodetic_to_ecef
 from estimator.measurements import FixQuality, GnssFix
 
-from .fc_decoder import FcClock, FcClockConfig
+from .clockmap import ClockMap, ClockMapConfig
 
 KNOTS_PER_MPS = 3600.0 / 1852.0
 """Speed conversion: 1 knot = 1852 m/h."""
@@ -294,7 +294,7 @@ class GnssDecoderConfig:
     max_speed_mps: float | None = field(default=None, metadata={"range": (1.0, MAX_SPEED_MPS), "unit": "m/s"})
     time_source: str = field(default="utc", metadata={"choices": ("utc", "arrival")})
     # GNSS epochs come at 1-20 Hz: a longer window than the FC's holds enough of them.
-    clock: FcClockConfig = field(default_factory=lambda: FcClockConfig(window_s=10.0))
+    clock: ClockMapConfig = field(default_factory=lambda: ClockMapConfig(window_s=10.0))
 
     def __post_init__(self) -> None:
         origin = (self.origin_lat_deg, self.origin_lon_deg, self.origin_height_m)
@@ -394,7 +394,7 @@ class GnssDecoder:
     exact; its arrival here is late by a latency that varies (output queue, USB/serial, the
     reader thread waiting for the interpreter while the control loop solves). So with
     ``time_source = "utc"`` the UTC time is mapped onto the process clock by the lower
-    envelope of (arrival − UTC) over a window (``FcClock``: offset + the smallest latency
+    envelope of (arrival − UTC) over a window (``ClockMap``: offset + the smallest latency
     seen) and ``latency_s`` — that smallest latency — is subtracted: the jitter drops out.
     Before the RMC gives a date, and with ``"arrival"``, ``t`` = the GGA's arrival −
     ``latency_s``.
@@ -445,7 +445,7 @@ class GnssDecoder:
             "epochs_without_gga", "implausible_fixes", "jumps", "bad_fields",
         )}
         self._epoch: _Epoch | None = None
-        self.clock = FcClock(self.config.clock)
+        self.clock = ClockMap(self.config.clock)
         self._expected: frozenset[str] | None = None
         self._seen: set[str] = set()
         self._date: _dt.date | None = None

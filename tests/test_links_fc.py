@@ -19,8 +19,8 @@ from estimator.measurements import AttitudeSample, ImuSample
 from links.base import Chunk
 from links.fc import FcLink, FcLinkConfig
 from links.fc_connection import parse_connection
-from links.fc_decoder import (PX4_MODES, CommandAck, FcClock, FcClockConfig, FcDecoder, FcDecoderConfig,
-                              FcLocalPosition, FcStatus, FcText, px4_custom_mode, px4_mode_name)
+from links import (PX4_MODES, CommandAck, FcClock, FcClockConfig, FcDecoder, FcDecoderConfig, FcLocalPosition,
+                   FcStatus, FcText, px4_custom_mode, px4_mode_name)
 from links.frames import q_ned_frd_to_enu_flu
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"

@@ -20,7 +20,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from estimator.measurements import ImuSample
 from links.fc import FcLink, FcLinkConfig
-from links.fc_decoder import SigningKeyError, advance_signing, enable_signing, load_signing_key, signing_timestamp
+from links import SigningKeyError, advance_signing, enable_signing, load_signing_key, signing_timestamp
 from sitl import SimConfig
 from sitl.virtual import VirtualVehicle, VirtualVehicleConfig
 from sitl.virtual_mavlink import MavlinkPortConfig
