@@ -6,7 +6,8 @@ be recorded, and for ``udpin`` mavutil remembers every sender (``recvfrom``) as 
 writes go to — stamps their arrival, runs :class:`~links.fc_decoder.FcDecoder` and hands
 ``Chunk("fc", t, data, measurements)`` to the sink. A service thread sends our HEARTBEAT
 (MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID), watches the FC's heartbeat (link
-lost after ``heartbeat_timeout_s``), asks for the IMU and attitude streams with
+lost after ``heartbeat_timeout_s``), sends TIMESYNC requests (links/timesync.py; the FC's
+own requests are answered by the reader at once), asks for the IMU and attitude streams with
 MAV_CMD_SET_MESSAGE_INTERVAL on first contact, after a link loss, after an FC reboot (its
 clock going back) and when the rate seen is far off, and retransmits unacknowledged
 commands (MAVLink command protocol: same command, ``confirmation`` + 1).
@@ -29,6 +30,7 @@ import logging
 import math
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -52,6 +54,7 @@ _OPEN_ERRORS = (OSError, serial.SerialException, ValueError)
 _READ_SIZE = 4096  # stream reads; a UDP recv returns one whole datagram whatever is asked
 _TICK_S = 0.02  # service thread period: heartbeat, link watch, rates, command retries
 _RATE_WINDOW_S = 1.0
+_DELIVERED_WINDOWS = 5  # one-second IMU rates the delivered rate is the median of
 _FORCE_DISARM = 21196.0  # MAV_CMD_COMPONENT_ARM_DISARM param2 magic: disarm even in flight
 _SIGNING_LINK_ID = 0  # our one link; a restart continues the stream with later (wall-clock) timestamps
 
@@ -67,7 +70,10 @@ class FcLinkConfig:
     after this long without its HEARTBEAT. ``imu_rate_hz`` / ``attitude_rate_hz``: HIGHRES_IMU
     and ATTITUDE_QUATERNION rates requested (0: leave the FC's own); re-requested when the
     rate measured over a second is off by more than ``rate_tolerance`` (relative), at most every
-    ``rate_check_s``. ``command_retry_s`` / ``command_attempts``: a command without an ack is
+    ``rate_check_s``. A delivered IMU rate below ``imu_rate_warn_ratio`` × the request (PX4
+    sends HIGHRES_IMU at most at its ``IMU_INTEG_RATE``) is logged as a warning once per
+    connection; the rate as delivered is ``FcLink.imu_rate_delivered_hz``.
+    ``command_retry_s`` / ``command_attempts``: a command without an ack is
     sent again after this long, this many times in all. ``reconnect_min_s``..``reconnect_max_s``:
     exponential backoff while a device cannot be opened. ``poll_s``: the reader's wait for
     data (bounds ``stop``). ``silence_reopen_s``: a serial port silent this long is reopened
@@ -94,6 +100,7 @@ class FcLinkConfig:
     attitude_rate_hz: float = field(default=100.0, metadata={"range": (0.0, 1000.0), "unit": "Hz"})
     rate_tolerance: float = field(default=0.5, metadata={"range": (0.01, 10.0)})
     rate_check_s: float = field(default=5.0, metadata={"range": (1.0, 3600.0), "unit": "s"})
+    imu_rate_warn_ratio: float = field(default=0.9, metadata={"range": (0.0, 1.0)})
     command_retry_s: float = field(default=0.5, metadata={"range": (0.01, 10.0), "unit": "s"})
     command_attempts: int = field(default=3, metadata={"range": (1, 20)})
     reconnect_min_s: float = field(default=0.1, metadata={"range": (0.001, 60.0), "unit": "s"})
@@ -188,11 +195,15 @@ class FcLink:
         self._window_after_request = False
         self.rates_hz: dict[str, float] = dict.fromkeys(self._totals, 0.0)
         """Measured over the last full second: ``imu``, ``attitude``, ``heartbeat``."""
+        self._imu_rates: deque[float] = deque(maxlen=_DELIVERED_WINDOWS)  # one-second rates, since the request
+        self._imu_rate_warned = False
+        self._next_timesync: float | None = None
         self._counters = dict.fromkeys((
             "bytes", "chunks", "opens", "reconnects", "open_failures", "decoder_errors", "sink_errors",
             "heartbeats_sent", "setpoints_sent", "setpoints_rejected", "commands_sent", "commands_acked",
             "commands_denied", "command_retries", "command_timeouts", "interval_requests",
-            "interval_rerequests", "link_lost", "send_dropped", "write_errors"), 0)
+            "interval_rerequests", "link_lost", "send_dropped", "write_errors", "timesync_requests",
+            "timesync_answered"), 0)
 
     # -- state --
 
@@ -229,9 +240,12 @@ class FcLink:
     def health(self) -> dict:
         """``state`` (``no_device`` | ``waiting`` for a first heartbeat | ``connected`` |
         ``lost``), ``connection``, ``target``, ``armed``, ``mode``, ``system_status``,
-        ``heartbeat_age_s``, ``last_data_age_s``, ``rates_hz``, ``clock_offset_s``,
-        ``signing`` (frames signed and verified), ``counters``, ``messages`` (valid frames by
-        name)."""
+        ``heartbeat_age_s``, ``last_data_age_s``, ``rates_hz``, ``imu_rate_requested_hz`` /
+        ``imu_rate_delivered_hz`` (:attr:`imu_rate_delivered_hz`), ``clock_offset_s`` (of the
+        lower envelope), ``clock_source`` (``timesync`` | ``envelope``: which map stamps the
+        FC's measurements now), ``timesync`` (``TimeSync.health``: ``converged``, ``offset_s``
+        FC − local, ``skew_ppm``, ``rtt_ms_median``/``rtt_ms_p99`` ...), ``signing`` (frames
+        signed and verified), ``counters``, ``messages`` (valid frames by name)."""
         now = self._clock()
         status, last_hb, last_data = self._status, self._last_heartbeat_t, self._last_data_t
         if self._conn is None:
@@ -250,11 +264,23 @@ class FcLink:
             "heartbeat_age_s": None if last_hb is None else now - last_hb,
             "last_data_age_s": None if last_data is None else now - last_data,
             "rates_hz": dict(self.rates_hz),
+            "imu_rate_requested_hz": self.config.imu_rate_hz,
+            "imu_rate_delivered_hz": self.imu_rate_delivered_hz,
             "clock_offset_s": self.decoder.clock.offset,
+            "clock_source": self.decoder.clock.source,
+            "timesync": self.decoder.timesync.health(),
             "signing": self._signing,
             "counters": self.counters,
             "messages": dict(self.decoder.message_counts),
         }
+
+    @property
+    def imu_rate_delivered_hz(self) -> float | None:
+        """HIGHRES_IMU rate the FC delivers (Hz): the median of the last five one-second
+        rates measured since the streams were last requested; None before the first. What
+        sizes anything kept per IMU sample (the estimator's delay history)."""
+        rates = list(self._imu_rates)
+        return float(np.median(rates)) if rates else None
 
     # -- lifecycle --
 
@@ -365,6 +391,8 @@ class FcLink:
         return False
 
     def _send(self, msg) -> bool:
+        """Pack and write ``msg`` (or what the callable ``msg`` builds, inside the lock: a
+        time stamp in it is then taken right before the write)."""
         with self._io_lock:
             conn = self._conn
             if conn is None or (getattr(conn, "udp_server", False) and not conn.clients):
@@ -372,12 +400,15 @@ class FcLink:
                 return False
             if self._signing:
                 advance_signing(self._mav, signing_timestamp(self._wall_clock()), self.decoder.signing_timestamp)
-            buf = msg.pack(self._mav)
+            buf = (msg() if callable(msg) else msg).pack(self._mav)
             self._mav.seq = (self._mav.seq + 1) % 256
             if conn.write(buf) == -1:  # mavserial's failure value; sockets swallow their errors
                 self._counters["write_errors"] += 1
                 return False
             return True
+
+    def _clock_ns(self) -> int:
+        return int(self._clock() * 1e9)
 
     def _time_boot_ms(self) -> int:
         return int((self._clock() - self._t0) * 1000.0) & 0xFFFFFFFF
@@ -455,6 +486,14 @@ class FcLink:
             self._counters["decoder_errors"] += 1
             _log.exception("fc: decoder failed")
             measurements = ()
+        if any(isinstance(m, TimesyncRequest) for m in measurements):
+            # Answered first, with the time of the answer: the FC takes our stamp as read half
+            # way through its round trip, so every delay before it counts against the sync.
+            for m in measurements:
+                if isinstance(m, TimesyncRequest) and self._send(
+                        lambda ts1=m.ts1: mavlink.MAVLink_timesync_message(self._clock_ns(), ts1)):
+                    self._counters["timesync_answered"] += 1
+            measurements = tuple(m for m in measurements if not isinstance(m, TimesyncRequest))
         for m in measurements:
             if isinstance(m, ImuSample):
                 self._totals["imu"] += 1
@@ -496,6 +535,7 @@ class FcLink:
                 next_heartbeat = now + 1.0 / self.config.heartbeat_hz
                 self._send_heartbeat()
             self._watch_link(now)
+            self._send_timesync(now)
             self._watch_rates(now)
             self._retry_commands(now)
 
@@ -504,6 +544,18 @@ class FcLink:
                                                 0, 0, mavlink.MAV_STATE_ACTIVE, 3)
         if self._send(msg):
             self._counters["heartbeats_sent"] += 1
+
+    def _send_timesync(self, now: float) -> None:
+        hz = self.config.decoder.timesync.rate_hz
+        if hz <= 0 or self.decoder.target is None:
+            return
+        due = self._next_timesync
+        if due is not None and now < due:
+            return
+        # On the grid, not from now: the 20 ms service tick would otherwise stretch the period.
+        self._next_timesync = now + 1.0 / hz if due is None or now - due > 1.0 / hz else due + 1.0 / hz
+        if self._send(lambda: mavlink.MAVLink_timesync_message(0, self._clock_ns())):
+            self._counters["timesync_requests"] += 1
 
     def _watch_link(self, now: float) -> None:
         connected = self.connected
@@ -523,6 +575,8 @@ class FcLink:
     def _request_streams(self, now: float) -> None:
         self._last_interval_request_t = now
         self._window_after_request = False  # the window running now began before the request
+        self._imu_rates.clear()
+        self._imu_rate_warned = False
         for msg_id, hz in ((mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, self.config.imu_rate_hz),
                            (mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, self.config.attitude_rate_hz)):
             if hz > 0:
@@ -536,6 +590,9 @@ class FcLink:
         self.rates_hz = {k: (totals[k] - self._window_totals[k]) / span for k in totals}
         measured_after_request = self._window_after_request
         self._window_totals, self._window_t, self._window_after_request = totals, now, True
+        if measured_after_request and self._connected:
+            self._imu_rates.append(self.rates_hz["imu"])
+            self._check_imu_rate()
         last = self._last_interval_request_t
         if not (self._connected and measured_after_request and last is not None
                 and now - last >= self.config.rate_check_s):
@@ -547,6 +604,16 @@ class FcLink:
             _log.info("fc: %s rate far from requested (%s): requesting again", ", ".join(off), self.rates_hz)
             self._counters["interval_rerequests"] += 1
             self._request_streams(now)
+
+    def _check_imu_rate(self) -> None:
+        want, got = self.config.imu_rate_hz, self.imu_rate_delivered_hz
+        if (want <= 0 or got is None or self._imu_rate_warned or len(self._imu_rates) < _DELIVERED_WINDOWS
+                or got >= self.config.imu_rate_warn_ratio * want):
+            return
+        self._imu_rate_warned = True
+        _log.warning("fc: HIGHRES_IMU arrives at %.0f Hz, %.0f Hz requested: PX4 sends it at most at its "
+                     "IMU_INTEG_RATE parameter (250 in SITL); set IMU_INTEG_RATE >= %.0f on the FC and reboot it, "
+                     "or request less (links.fc.imu_rate_hz)", got, want, want)
 
     def _retry_commands(self, now: float) -> None:
         target = self.decoder.target

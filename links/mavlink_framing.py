@@ -51,7 +51,13 @@ def _payload_limits(cls: type[mavlink.MAVLink_message]) -> tuple[int, int]:
     return base, full
 
 
-PAYLOAD_LIMITS: dict[int, tuple[int, int]] = {i: _payload_limits(c) for i, c in mavlink.mavlink_map.items()}
+# Extension fields newer than pymavlink's common.xml that PX4 sends (bytes): TIMESYNC's
+# target_system/target_component, in every answer to a request. pymavlink decodes the
+# fields it knows and ignores the rest; the CRC_EXTRA does not cover extensions.
+_NEWER_EXTENSIONS = {mavlink.MAVLINK_MSG_ID_TIMESYNC: 2}
+PAYLOAD_LIMITS: dict[int, tuple[int, int]] = {
+    i: (base, full + _NEWER_EXTENSIONS.get(i, 0))
+    for i, (base, full) in ((i, _payload_limits(c)) for i, c in mavlink.mavlink_map.items())}
 """Message id → (base, full) payload length (bytes) in the common dialect."""
 
 

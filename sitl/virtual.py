@@ -28,9 +28,9 @@ stream alive for ``offboard_entry_time`` — AUTO.LOITER = hold, AUTO.LAND = lan
 AUTO.TAKEOFF; manual modes are refused as PX4 refuses them without RC), NAV_LAND,
 NAV_TAKEOFF, SET/GET_MESSAGE_INTERVAL, REQUEST_MESSAGE, REQUEST_AUTOPILOT_CAPABILITIES;
 anything else UNSUPPORTED. SET_ATTITUDE_TARGET with body rates and thrust drives the FC;
-a few read-only parameters answer PARAM_REQUEST_LIST/READ; TIMESYNC is answered. The
-offboard-loss failsafe is the FC model's; auto-disarm after landing (COM_DISARM_LAND) and
-before take-off (COM_DISARM_PRFLT) is done here.
+a few read-only parameters answer PARAM_REQUEST_LIST/READ; TIMESYNC is answered, and asked at
+10 Hz like PX4 (``sitl.virtual_timesync``). The offboard-loss failsafe is the FC model's;
+auto-disarm after landing (COM_DISARM_LAND) and before take-off (COM_DISARM_PRFLT) is done here.
 
 Signing (``signing_key_file``): both MAVLink links enforce MAVLink 2 signing as PX4 does when
 it is required — everything sent is signed, and a message that is not correctly signed with
@@ -75,6 +75,7 @@ from links.mag import AXES
 from .fc import SP_VZ, FcMode
 from .vehicle import SimConfig, SimVehicle
 from .virtual_mavlink import MavlinkInstance, MavlinkPortConfig, Px4AutoMode, Px4MainMode
+from .virtual_timesync import TimesyncPeer
 from .virtual_pty import PtyDevice
 from .world import P, Q, V
 
@@ -224,6 +225,7 @@ class VirtualVehicle:
         self._schedule([f for f in config.faults if not f.after_arm], 0.0)
         self._faults_after_arm = [f for f in config.faults if f.after_arm]
         self._params = self._parameters()
+        self._timesync = TimesyncPeer()
         # Messages sent from the current state on their own schedule, in this order;
         # ``_state_due``: when the next of them is due on any link.
         self._state_streams: tuple[tuple[int, Callable], ...] = (
@@ -300,6 +302,7 @@ class VirtualVehicle:
             "links": {link.name: dict(link.counters) for link in self._links},
             "devices": {name: dict(d.counters) for name, d in self.devices.items()},
             "pacing": self._pacing(),
+            "timesync": self._timesync.status(),
         }
 
     def start(self) -> None:
@@ -391,6 +394,7 @@ class VirtualVehicle:
                     errors[msg.get_type()] = errors.get(msg.get_type(), 0) + 1
                     self.counters["last_handler_error"] = repr(e)
         self._stream_state()
+        self._timesync.tick(self._links, self._clock() - self._t0)
         for link in self._links:
             link.flush()
         if self._imu_arrivals:
@@ -656,9 +660,7 @@ class VirtualVehicle:
                 link.queue(mavlink.MAVLink_ping_message(msg.time_usec, msg.seq, msg.get_srcSystem(),
                                                         msg.get_srcComponent()))
         elif kind == "TIMESYNC":
-            if msg.tc1 == 0:
-                now_ns = int((self._clock() - self._t0) * 1e9)
-                link.queue(mavlink.MAVLink_timesync_message(now_ns, msg.ts1))
+            self._timesync.handle(link, msg, self._clock() - self._t0)
         elif kind != "HEARTBEAT":
             ignored = self.counters["messages_ignored"]
             ignored[kind] = ignored.get(kind, 0) + 1
