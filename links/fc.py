@@ -43,6 +43,7 @@ from .base import Chunk, Clock, Sink
 from .fc_connection import MavlinkEndpoint, parse_connection
 from .fc_decoder import FcDecoder, FcDecoderConfig
 from .fc_messages import CommandAck, FcStatus, TimesyncRequest
+from .forward import ForwardConfig, Forwarder
 from .px4 import PX4_MODES
 from .signing import advance_signing, enable_signing, load_signing_key, signing_timestamp
 from .frames import flu_to_frd
@@ -88,6 +89,9 @@ class FcLinkConfig:
     behind the newest accepted) and only frames correctly signed with it are accepted
     (``FcDecoder``; the others are counted and dropped). Only the path is configuration:
     the key itself is in no config dump, repr, health, counter, log or recording.
+
+    ``forward``: ground-station endpoints the FC's frames are routed to and from
+    (links/forward.py; none by default).
     """
 
     connection: str = "udpin://0.0.0.0:14540"
@@ -109,6 +113,7 @@ class FcLinkConfig:
     silence_reopen_s: float = field(default=5.0, metadata={"range": (0.1, 600.0), "unit": "s"})
     signing_key_file: str | None = None
     decoder: FcDecoderConfig = field(default_factory=FcDecoderConfig)
+    forward: ForwardConfig = field(default_factory=ForwardConfig)
 
     def __post_init__(self) -> None:
         parse_connection(self.connection, self.baudrate)  # a bad string stops start-up, named
@@ -173,6 +178,10 @@ class FcLink:
         if key is not None:
             enable_signing(self._mav, key, _SIGNING_LINK_ID)
             _log.info("fc: MAVLink 2 signing on (key from %s)", config.signing_key_file)
+        self.forwarder: Forwarder | None = None
+        if config.forward.endpoints:
+            self.forwarder = Forwarder(config.forward, self.send_raw, self._companion_flying, signing=key is not None)
+            self.decoder.collect_frames = True
         self._conn = None
         self._io_lock = threading.Lock()  # the connection (recv and write) and the encoder's seq
         self._acks = threading.Condition()  # pending commands and ack bookkeeping
@@ -245,7 +254,8 @@ class FcLink:
         lower envelope), ``clock_source`` (``timesync`` | ``envelope``: which map stamps the
         FC's measurements now), ``timesync`` (``TimeSync.health``: ``converged``, ``offset_s``
         FC − local, ``skew_ppm``, ``rtt_ms_median``/``rtt_ms_p99`` ...), ``signing`` (frames
-        signed and verified), ``counters``, ``messages`` (valid frames by name)."""
+        signed and verified), ``forward`` (``Forwarder.health``, None without endpoints),
+        ``counters``, ``messages`` (valid frames by name)."""
         now = self._clock()
         status, last_hb, last_data = self._status, self._last_heartbeat_t, self._last_data_t
         if self._conn is None:
@@ -270,6 +280,7 @@ class FcLink:
             "clock_source": self.decoder.clock.source,
             "timesync": self.decoder.timesync.health(),
             "signing": self._signing,
+            "forward": None if self.forwarder is None else self.forwarder.health(),
             "counters": self.counters,
             "messages": dict(self.decoder.message_counts),
         }
@@ -289,6 +300,8 @@ class FcLink:
         if any(t.is_alive() for t in self._threads):
             return
         self._stopping.clear()
+        if self.forwarder is not None:
+            self.forwarder.start()  # a forward port that cannot be bound stops the start here
         self._threads = [threading.Thread(target=self._read_loop, name="fc-reader", daemon=True),
                          threading.Thread(target=self._service_loop, name="fc-service", daemon=True)]
         for t in self._threads:
@@ -301,6 +314,8 @@ class FcLink:
             t.join(timeout=self.config.poll_s + 1.0)
             if t.is_alive():
                 _log.warning("fc: thread %s did not stop in time", t.name)
+        if self.forwarder is not None:
+            self.forwarder.stop()
         self._close()
 
     # -- sending (any thread, non-blocking) --
@@ -384,6 +399,21 @@ class FcLink:
             self._pending.setdefault(command, []).append(_Pending(command, params, self._clock()))
             self._counters["commands_sent"] += 1
         return self._send(mavlink.MAVLink_command_long_message(target[0], target[1], command, 0, *params))
+
+    def send_raw(self, frame: bytes) -> bool:
+        """Write a whole frame as it is (a ground station's, forwarded): neither re-signed nor
+        renumbered, so the FC checks its sender's signature and sequence. False when not
+        written (no connection, no UDP peer yet, a write error)."""
+        with self._io_lock:
+            conn = self._conn
+            if conn is None or (getattr(conn, "udp_server", False) and not conn.clients):
+                return False
+            return conn.write(frame) != -1
+
+    def _companion_flying(self) -> bool:
+        """Armed in OFFBOARD: the companion's setpoints fly the vehicle."""
+        s = self._status
+        return s is not None and s.armed and s.mode == "OFFBOARD"
 
     def _drop(self) -> bool:
         with self._io_lock:
@@ -494,6 +524,8 @@ class FcLink:
                         lambda ts1=m.ts1: mavlink.MAVLink_timesync_message(self._clock_ns(), ts1)):
                     self._counters["timesync_answered"] += 1
             measurements = tuple(m for m in measurements if not isinstance(m, TimesyncRequest))
+        if self.forwarder is not None:
+            self.forwarder.from_fc(self.decoder.frames)
         for m in measurements:
             if isinstance(m, ImuSample):
                 self._totals["imu"] += 1

@@ -7,14 +7,15 @@ Accepted forms (one parser, so configuration files may use either tool's syntax)
 | ``udpin://0.0.0.0:14540``, ``udp://:14540`` (MAVSDK), ``udpin:0.0.0.0:14540``, ``udp:0.0.0.0:14540``, ``0.0.0.0:14540`` | listen on UDP, reply to whoever sent |
 | ``udpout://127.0.0.1:14580``, ``udpout:127.0.0.1:14580`` | send to host:port, receive on the socket's ephemeral port |
 | ``tcp://host:port``, ``tcpout://host:port``, ``tcp:host:port`` | TCP client |
+| ``tcpin://0.0.0.0:5760``, ``tcpin:0.0.0.0:5760`` | TCP server (accepts clients) |
 | ``serial:///dev/ttyACM0:921600``, ``serial:///dev/ttyACM0`` (+ baudrate), ``/dev/ttyACM0`` (+ baudrate), ``/dev/ttyACM0,921600``, ``COM3`` | serial port |
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-KINDS = ("udpin", "udpout", "tcp", "serial")
-_SCHEMES = {"udpin": "udpin", "udp": "udpin", "udpout": "udpout", "tcp": "tcp", "tcpout": "tcp",
+KINDS = ("udpin", "udpout", "tcp", "tcpin", "serial")
+_SCHEMES = {"udpin": "udpin", "udp": "udpin", "udpout": "udpout", "tcp": "tcp", "tcpout": "tcp", "tcpin": "tcpin",
             "serial": "serial"}
 
 
@@ -35,7 +36,7 @@ class MavlinkEndpoint:
     @property
     def is_stream(self) -> bool:
         """Byte stream (serial, TCP): no data after a readable select means the peer is gone."""
-        return self.kind in ("serial", "tcp")
+        return self.kind in ("serial", "tcp", "tcpin")
 
     def open(self, source_system: int, source_component: int):
         """A new ``mavutil`` connection (raises OSError/serial.SerialException if it cannot be
@@ -86,4 +87,4 @@ def parse_connection(connection: str, baudrate: int = 57600) -> MavlinkEndpoint:
         if baudrate <= 0:
             raise ValueError(f"MAVLink connection {connection!r}: baud rate must be positive")
         return MavlinkEndpoint("serial", rest, baudrate)
-    return MavlinkEndpoint(kind, _host_port(rest, connection, "0.0.0.0" if kind == "udpin" else None), baudrate)
+    return MavlinkEndpoint(kind, _host_port(rest, connection, "0.0.0.0" if kind in ("udpin", "tcpin") else None), baudrate)

@@ -139,7 +139,8 @@ class FcDecoder:
         if self.collect_frames:
             self.frames = [frame for _, frame in frames]
         for msg, _ in frames:
-            self._handle(t, msg, out)
+            if msg is not None:
+                self._handle(t, msg, out)
         self.counters["clock_resets"] = self.clock.resets
         return out
 

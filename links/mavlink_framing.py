@@ -87,15 +87,16 @@ class MavlinkFramer:
         """Bytes held back (a frame incomplete so far) and not yet counted anywhere."""
         return len(self._buf) - max(0, min(len(self._buf), self._covered_end - self._base))
 
-    def feed(self, data: bytes) -> list[tuple[mavlink.MAVLink_message, bytes]]:
-        """The frames ``data`` completes, with their messages, in stream order.
+    def feed(self, data: bytes) -> list[tuple[mavlink.MAVLink_message | None, bytes]]:
+        """The frames ``data`` completes, with their messages, in stream order; frames of ids
+        the dialect lacks (delimited by the next magic byte) with None as the message.
 
         A candidate frame waits until all its claimed bytes are in, so garbage that looks
         like a long header delays the frames behind it by up to 280 bytes of stream.
         """
         buf = self._buf
         buf += data
-        out: list[tuple[mavlink.MAVLink_message, bytes]] = []
+        out: list[tuple[mavlink.MAVLink_message | None, bytes]] = []
         i, n = 0, len(buf)
         while i < n:
             b = buf[i]
@@ -125,6 +126,11 @@ class MavlinkFramer:
                 if buf[i + length] in (_MAGIC_V1, _MAGIC_V2):
                     self._frame(i, length, b, buf[i + 2] if v2 else 0)
                     self.counters["unknown_id"] += 1
+                    frame = bytes(buf[i:i + length])
+                    # Handed on undecoded (a router forwards what it cannot read): with a key,
+                    # only if its signature holds.
+                    if self._verifier is None or self._verifier.check(frame) is None:
+                        out.append((None, frame))
                 else:
                     self._skip(i, i + 1)
                 i += 1
