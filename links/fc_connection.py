@@ -87,4 +87,5 @@ def parse_connection(connection: str, baudrate: int = 57600) -> MavlinkEndpoint:
         if baudrate <= 0:
             raise ValueError(f"MAVLink connection {connection!r}: baud rate must be positive")
         return MavlinkEndpoint("serial", rest, baudrate)
-    return MavlinkEndpoint(kind, _host_port(rest, connection, "0.0.0.0" if kind in ("udpin", "tcpin") else None), baudrate)
+    listener = kind in ("udpin", "tcpin")
+    return MavlinkEndpoint(kind, _host_port(rest, connection, "0.0.0.0" if listener else None), baudrate)
