@@ -178,10 +178,12 @@ def test_fc_frames_reach_udp_and_tcp_ground_stations():
 
 
 class Gcs:
-    """A pymavlink ground station listening on a UDP port (as QGroundControl on 14550)."""
+    """A pymavlink ground station listening on a UDP port (as QGroundControl on 14550),
+    signing with ``key`` if given."""
 
-    def __init__(self, port: int) -> None:
+    def __init__(self, port: int, key: bytes | None = None) -> None:
         self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=190)
+        self._key = key
         self.counts: dict[str, int] = {}
         self.params: dict[str, float] = {}
         self.heartbeat: tuple[int, int] | None = None
@@ -194,6 +196,10 @@ class Gcs:
             msg = self.conn.recv_match(blocking=True, timeout=0.1)
             if msg is None:
                 continue
+            if self._key is not None and self.conn.mav.signing.secret_key is None:
+                # After the first message: mavutil replaces its encoder when it switches to
+                # MAVLink 2 on the first v2 frame, dropping any signing set up before.
+                self.conn.setup_signing(self._key, sign_outgoing=True, link_id=5)
             name = msg.get_type()
             self.counts[name] = self.counts.get(name, 0) + 1
             if name == "HEARTBEAT" and msg.autopilot == mavlink.MAV_AUTOPILOT_PX4:

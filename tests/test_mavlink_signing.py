@@ -19,6 +19,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from estimator.measurements import ImuSample
+from links import ForwardConfig
 from links.fc import FcLink, FcLinkConfig
 from links import SigningKeyError, advance_signing, enable_signing, load_signing_key, signing_timestamp
 from sitl import SimConfig
@@ -302,3 +303,33 @@ def test_a_link_with_the_key_ignores_an_fc_that_does_not_sign(tmp_path, vehicle_
         assert not any(c.measurements for c in chunks)
     finally:
         link.stop()
+
+
+def test_a_gcs_through_a_signed_link_must_sign_too(tmp_path, vehicle_for):
+    """Signed FC link with a forward endpoint: a GCS holding the key reads a parameter through
+    the companion (its frames reach the vehicle as it signed them, and the vehicle verifies
+    them); an unsigned GCS's frames are dropped by the companion, counted."""
+    from test_forward import Gcs
+
+    key_file = write_key(tmp_path / "key")
+    port, signed_port, unsigned_port = free_udp_port(), free_udp_port(), free_udp_port()
+    link = FcLink(FcLinkConfig(connection=f"udpin://127.0.0.1:{port}", signing_key_file=str(key_file),
+                               forward=ForwardConfig(endpoints=(f"udpout://127.0.0.1:{signed_port}",
+                                                                f"udpout://127.0.0.1:{unsigned_port}"))),
+                  lambda chunk: None)
+    vehicle = vehicle_for(port, key_file)
+    signed, unsigned = Gcs(signed_port, key=KEY), Gcs(unsigned_port)
+    link.start()
+    try:
+        assert wait_for(lambda: signed.heartbeat is not None, 10.0)
+        assert signed.read_param("MAV_SYS_ID", signed.heartbeat) == 1.0
+        # Every FC frame goes to both endpoints: ask for a parameter only this one asks for.
+        assert unsigned.read_param("COM_OF_LOSS_T", (1, 1), timeout=1.5) is None
+        fwd = link.health()["forward"]["counters"]
+        assert fwd["gcs_unsigned"] >= 3 and fwd["to_fc"] >= 1
+        rx = vehicle.status()["links"]["companion"]
+        assert rx["rx_unsigned"] == rx["rx_bad_signature"] == 0
+    finally:
+        link.stop()
+        signed.close()
+        unsigned.close()
