@@ -30,7 +30,6 @@ import logging
 import math
 import threading
 import time
-from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -43,6 +42,7 @@ from .base import Chunk, Clock, Sink
 from .fc_connection import MavlinkEndpoint, parse_connection
 from .fc_decoder import FcDecoder, FcDecoderConfig
 from .fc_messages import CommandAck, FcStatus, TimesyncRequest
+from .fc_rates import StreamRates
 from .forward import ForwardConfig, Forwarder
 from .px4 import PX4_MODES
 from .signing import advance_signing, enable_signing, load_signing_key, signing_timestamp
@@ -54,8 +54,6 @@ LINK_NAME = "fc"
 _OPEN_ERRORS = (OSError, serial.SerialException, ValueError)
 _READ_SIZE = 4096  # stream reads; a UDP recv returns one whole datagram whatever is asked
 _TICK_S = 0.02  # service thread period: heartbeat, link watch, rates, command retries
-_RATE_WINDOW_S = 1.0
-_DELIVERED_WINDOWS = 5  # one-second IMU rates the delivered rate is the median of
 _FORCE_DISARM = 21196.0  # MAV_CMD_COMPONENT_ARM_DISARM param2 magic: disarm even in flight
 _SIGNING_LINK_ID = 0  # our one link; a restart continues the stream with later (wall-clock) timestamps
 
@@ -193,19 +191,12 @@ class FcLink:
         self._status: FcStatus | None = None
         self._connected = False
         self._seen_clock_resets = 0
-        self._last_interval_request_t: float | None = None
         self._pending: dict[int, list[_Pending]] = {}
         self._final_acks: dict[int, int] = {}  # command -> number of final acks seen
         self._last_result: dict[int, int] = {}
         self._ack_mark: dict[int, int] = {}  # command -> final acks seen when last sent
-        self._totals = {"imu": 0, "attitude": 0, "heartbeat": 0}  # written by the reader only
-        self._window_totals = dict(self._totals)
-        self._window_t = self._t0
-        self._window_after_request = False
-        self.rates_hz: dict[str, float] = dict.fromkeys(self._totals, 0.0)
-        """Measured over the last full second: ``imu``, ``attitude``, ``heartbeat``."""
-        self._imu_rates: deque[float] = deque(maxlen=_DELIVERED_WINDOWS)  # one-second rates, since the request
-        self._imu_rate_warned = False
+        self.stream_rates = StreamRates({"imu": config.imu_rate_hz, "attitude": config.attitude_rate_hz},
+                                 config.rate_tolerance, config.rate_check_s, config.imu_rate_warn_ratio, self._t0)
         self._next_timesync: float | None = None
         self._counters = dict.fromkeys((
             "bytes", "chunks", "opens", "reconnects", "open_failures", "decoder_errors", "sink_errors",
@@ -286,12 +277,15 @@ class FcLink:
         }
 
     @property
+    def rates_hz(self) -> dict[str, float]:
+        """Measured over the last full second: ``imu``, ``attitude``, ``heartbeat``."""
+        return self.stream_rates.rates_hz
+
+    @property
     def imu_rate_delivered_hz(self) -> float | None:
-        """HIGHRES_IMU rate the FC delivers (Hz): the median of the last five one-second
-        rates measured since the streams were last requested; None before the first. What
-        sizes anything kept per IMU sample (the estimator's delay history)."""
-        rates = list(self._imu_rates)
-        return float(np.median(rates)) if rates else None
+        """HIGHRES_IMU rate the FC delivers (Hz; links/fc_rates.py), None before it is
+        measured: what sizes anything kept per IMU sample (the estimator's delay history)."""
+        return self.stream_rates.imu_delivered_hz
 
     # -- lifecycle --
 
@@ -528,11 +522,11 @@ class FcLink:
             self.forwarder.from_fc(self.decoder.frames)
         for m in measurements:
             if isinstance(m, ImuSample):
-                self._totals["imu"] += 1
+                self.stream_rates.count("imu")
             elif isinstance(m, AttitudeSample):
-                self._totals["attitude"] += 1
+                self.stream_rates.count("attitude")
             elif isinstance(m, FcStatus):
-                self._totals["heartbeat"] += 1
+                self.stream_rates.count("heartbeat")
                 self._status, self._last_heartbeat_t = m, m.t
             elif isinstance(m, CommandAck):
                 self._on_ack(m)
@@ -568,7 +562,10 @@ class FcLink:
                 self._send_heartbeat()
             self._watch_link(now)
             self._send_timesync(now)
-            self._watch_rates(now)
+            if self.stream_rates.update(now, self._connected):
+                _log.info("fc: rates far from requested (%s): requesting again", self.stream_rates.rates_hz)
+                self._counters["interval_rerequests"] += 1
+                self._request_streams(now)
             self._retry_commands(now)
 
     def _send_heartbeat(self) -> None:
@@ -605,47 +602,11 @@ class FcLink:
         self._seen_clock_resets = resets
 
     def _request_streams(self, now: float) -> None:
-        self._last_interval_request_t = now
-        self._window_after_request = False  # the window running now began before the request
-        self._imu_rates.clear()
-        self._imu_rate_warned = False
+        self.stream_rates.requested_now(now)
         for msg_id, hz in ((mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, self.config.imu_rate_hz),
                            (mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, self.config.attitude_rate_hz)):
             if hz > 0:
                 self.request_message_interval(msg_id, hz)
-
-    def _watch_rates(self, now: float) -> None:
-        span = now - self._window_t
-        if span < _RATE_WINDOW_S:
-            return
-        totals = dict(self._totals)
-        self.rates_hz = {k: (totals[k] - self._window_totals[k]) / span for k in totals}
-        measured_after_request = self._window_after_request
-        self._window_totals, self._window_t, self._window_after_request = totals, now, True
-        if measured_after_request and self._connected:
-            self._imu_rates.append(self.rates_hz["imu"])
-            self._check_imu_rate()
-        last = self._last_interval_request_t
-        if not (self._connected and measured_after_request and last is not None
-                and now - last >= self.config.rate_check_s):
-            return
-        c = self.config
-        off = [name for name, want in (("imu", c.imu_rate_hz), ("attitude", c.attitude_rate_hz))
-               if want > 0 and abs(self.rates_hz[name] - want) > c.rate_tolerance * want]
-        if off:
-            _log.info("fc: %s rate far from requested (%s): requesting again", ", ".join(off), self.rates_hz)
-            self._counters["interval_rerequests"] += 1
-            self._request_streams(now)
-
-    def _check_imu_rate(self) -> None:
-        want, got = self.config.imu_rate_hz, self.imu_rate_delivered_hz
-        if (want <= 0 or got is None or self._imu_rate_warned or len(self._imu_rates) < _DELIVERED_WINDOWS
-                or got >= self.config.imu_rate_warn_ratio * want):
-            return
-        self._imu_rate_warned = True
-        _log.warning("fc: HIGHRES_IMU arrives at %.0f Hz, %.0f Hz requested: PX4 sends it at most at its "
-                     "IMU_INTEG_RATE parameter (250 in SITL); set IMU_INTEG_RATE >= %.0f on the FC and reboot it, "
-                     "or request less (links.fc.imu_rate_hz)", got, want, want)
 
     def _retry_commands(self, now: float) -> None:
         target = self.decoder.target

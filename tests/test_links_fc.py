@@ -2,6 +2,7 @@
 against a minimal fake PX4 over loopback UDP (and a serial pty that vanishes)."""
 from __future__ import annotations
 
+import logging
 import os
 import pty
 import select
@@ -735,3 +736,34 @@ def test_link_against_the_virtual_vehicle():
         vehicle.stop()
         link.stop()
         gcs.close()
+
+
+def test_delivered_imu_rate_and_the_imu_integ_rate_warning(caplog):
+    """PX4 SITL caps HIGHRES_IMU at IMU_INTEG_RATE (248 Hz for 400 asked): the delivered rate
+    is the median of five one-second windows after the request, warned about once (naming
+    the parameter), not re-requested (within ``tolerance``); a stream at a quarter of the
+    request is asked for again after ``check_s``."""
+    from links.fc_rates import StreamRates
+
+    caplog.set_level(logging.WARNING, logger="links")
+    rates = StreamRates({"imu": 400.0, "attitude": 100.0}, tolerance=0.5, check_s=5.0, warn_ratio=0.9, t0=0.0)
+    rates.requested_now(0.0)
+    again = []
+    for k in range(1, 8 * 248 + 1):
+        rates.count("imu")
+        if k % 248 == 0:
+            for _ in range(100):
+                rates.count("attitude")
+            again += rates.update(k / 248, connected=True)
+    assert rates.imu_delivered_hz == pytest.approx(248.0) and again == []
+    warnings = [r.getMessage() for r in caplog.records if "IMU_INTEG_RATE" in r.getMessage()]
+    assert len(warnings) == 1 and "248 Hz" in warnings[0]
+
+    slow = StreamRates({"imu": 400.0}, tolerance=0.5, check_s=5.0, warn_ratio=0.9, t0=0.0)
+    slow.requested_now(0.0)
+    asked = []
+    for second in range(1, 8):
+        for _ in range(100):
+            slow.count("imu")
+        asked.append(slow.update(float(second), connected=True))
+    assert asked[:4] == [[]] * 4 and ["imu"] in asked[4:]

@@ -216,7 +216,7 @@ def test_timesync_with_real_px4(px4, caplog):
     load (−4400..−6600 ppm seen), by up to ~5 ms: only checked to be the same offset.
     RTT p99 is reported, and the delivered IMU rate (PX4 SITL: ``IMU_INTEG_RATE`` 250 →
     ~248 Hz for 400 requested) is measured and warned about."""
-    caplog.set_level(logging.WARNING, logger="links.fc")
+    caplog.set_level(logging.WARNING, logger="links")
     link = FcLink(FcLinkConfig(connection=f"udpin://127.0.0.1:{px4.ports.offboard_remote}"), lambda c: None)
     link.start()
     try:
