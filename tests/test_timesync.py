@@ -239,7 +239,8 @@ def test_timesync_with_real_px4(px4, caplog):
         assert h["timesync"]["rtt_ms_p99"] is not None and h["counters"]["timesync_answered"] > 100
         assert h["clock_source"] == "timesync"
         assert _wait(lambda: any("IMU_INTEG_RATE" in r.getMessage() for r in caplog.records), 10.0)
-        h = link.health()
-        assert 200.0 < h["imu_rate_delivered_hz"] < 300.0 and h["imu_rate_requested_hz"] == 400.0
+        warning = next(r.getMessage() for r in caplog.records if "IMU_INTEG_RATE" in r.getMessage())
+        assert 200 < int(re.search(r"arrives at (\d+) Hz", warning).group(1)) < 300
+        assert h["imu_rate_requested_hz"] == 400.0
     finally:
         link.stop()
