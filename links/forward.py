@@ -132,9 +132,8 @@ class Forwarder:
             "gcs_refused", "gcs_stream_refused", "gcs_unsigned", "gcs_write_failed", "peers"), 0)
         self._framing: dict[str, int] = {}
         self._queue: deque[bytes] = deque()
-        self._wake_r, self._wake_w = os.pipe()
-        os.set_blocking(self._wake_r, False)
-        os.set_blocking(self._wake_w, False)
+        self._wake_r: int | None = None  # a pipe the FC reader wakes the thread with, while running
+        self._wake_w: int | None = None
         self._stopping = threading.Event()
         self._thread: threading.Thread | None = None
         self._sel: selectors.BaseSelector | None = None
@@ -156,31 +155,41 @@ class Forwarder:
             frames = frames[:max(room, 0)]
         self._queue.extend(frames)
         self.counters["fc_frames"] += len(frames)
+        self._wake()
+
+    def _wake(self) -> None:
+        fd = self._wake_w
+        if fd is None:
+            return  # not running: the frames wait (bounded) for the start
         try:
-            os.write(self._wake_w, b"\0")
-        except BlockingIOError:
-            pass  # a wake-up is pending already
+            os.write(fd, b"\0")
+        except OSError:
+            pass  # a wake-up is pending already (pipe full), or just stopped
 
     # -- lifecycle --
 
     def start(self) -> None:
         """Open the endpoints (a bind that fails raises OSError naming it) and start."""
+        self._wake_r, self._wake_w = os.pipe()
+        os.set_blocking(self._wake_r, False)
+        os.set_blocking(self._wake_w, False)
         self._sel = selectors.DefaultSelector()
         self._sel.register(self._wake_r, selectors.EVENT_READ, None)
-        for i, ep in enumerate(self.endpoints):
-            self._socks.append(self._open(i, ep))
-            self._peers.append({})
-            self._next_connect.append(0.0)
+        try:
+            for i, ep in enumerate(self.endpoints):
+                self._peers.append({})
+                self._next_connect.append(0.0)
+                self._socks.append(self._open(i, ep))
+        except OSError:
+            self.stop()  # what was opened already
+            raise
         self._stopping.clear()
         self._thread = threading.Thread(target=self._run, name="fc-forward", daemon=True)
         self._thread.start()
 
     def stop(self) -> None:
         self._stopping.set()
-        try:
-            os.write(self._wake_w, b"\0")
-        except BlockingIOError:
-            pass
+        self._wake()
         if self._thread is not None:
             self._thread.join(2.0)
         for i in range(len(self._socks)):
@@ -191,10 +200,14 @@ class Forwarder:
                 self._socks[i].close()
         self._socks.clear()
         self._peers.clear()
+        self._next_connect.clear()
         if self._sel is not None:
             self._sel.close()
-        for fd in (self._wake_r, self._wake_w):
-            os.close(fd)
+            self._sel = None
+        fds, self._wake_r, self._wake_w = (self._wake_r, self._wake_w), None, None
+        for fd in fds:
+            if fd is not None:
+                os.close(fd)
 
     def health(self) -> dict:
         return {"endpoints": list(self.config.endpoints), "queued": len(self._queue),

@@ -177,6 +177,21 @@ def test_fc_frames_reach_udp_and_tcp_ground_stations():
         fwd.stop()
 
 
+def test_a_port_in_use_stops_the_start_and_a_forwarder_restarts():
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
+        taken.bind(("127.0.0.1", 0))
+        port = taken.getsockname()[1]
+        fwd = Forwarder(ForwardConfig(endpoints=("udpout://127.0.0.1:9", f"udpin://127.0.0.1:{port}")),
+                        lambda f: True, lambda: False)
+        with pytest.raises(OSError, match=f"udpin:127.0.0.1:{port}"):
+            fwd.start()
+    with Harness() as h:
+        h.fwd.stop()
+        h.fwd.start()
+        h.send(pack(param_read()))
+        assert wait_for(lambda: len(h.to_fc) == 1)
+
+
 class Gcs:
     """A pymavlink ground station listening on a UDP port (as QGroundControl on 14550),
     signing with ``key`` if given."""
