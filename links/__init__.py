@@ -8,7 +8,8 @@ from .fc_connection import MavlinkEndpoint, parse_connection
 from .clockmap import ClockMap, ClockMapConfig
 from .fc_decoder import FcDecoder, FcDecoderConfig
 from .fc_messages import CommandAck, FcLocalPosition, FcStatus, FcText, TimesyncRequest
-from .forward import READ_ONLY_COMMANDS, ForwardConfig, Forwarder
+from .fc_rates import StreamRates
+from .forward import READ_ONLY_COMMANDS, ForwardConfig, Forwarder, parse_endpoint
 from .mavlink_framing import PAYLOAD_LIMITS, MavlinkFramer
 from .px4 import PX4_MODES, px4_custom_mode, px4_mode_name
 from .signing import (
@@ -29,7 +30,7 @@ from .telemetry import (
 
 __all__ = [
     "frames", "Chunk", "Clock", "Decoder", "Sink",
-    "READ_ONLY_COMMANDS", "ForwardConfig", "Forwarder", "ClockMap", "ClockMapConfig", "MavlinkFramer", "TimeSync", "TimesyncConfig", "TimesyncRequest",
+    "StreamRates", "READ_ONLY_COMMANDS", "ForwardConfig", "Forwarder", "parse_endpoint", "ClockMap", "ClockMapConfig", "MavlinkFramer", "TimeSync", "TimesyncConfig", "TimesyncRequest",
     "FcLink", "FcLinkConfig", "MavlinkEndpoint", "parse_connection", "PAYLOAD_LIMITS", "PX4_UNSIGNED_ALLOWED",
     "SigningKeyError", "SigningVerifier", "advance_signing", "enable_signing", "load_signing_key", "signing_timestamp",
     "PX4_MODES", "CommandAck", "FcClock",

@@ -15,8 +15,7 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
-from links import FcLink, FcLinkConfig, ForwardConfig, Forwarder, advance_signing, enable_signing
-from links.forward import parse_endpoint
+from links import FcLink, FcLinkConfig, ForwardConfig, Forwarder, advance_signing, enable_signing, parse_endpoint
 
 PX4_DIR = Path(__file__).resolve().parents[2] / "shared" / "px4-sitl"
 KEY = hashlib.sha256(b"agile-companion forward key").digest()

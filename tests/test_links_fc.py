@@ -743,7 +743,7 @@ def test_delivered_imu_rate_and_the_imu_integ_rate_warning(caplog):
     is the median of five one-second windows after the request, warned about once (naming
     the parameter), not re-requested (within ``tolerance``); a stream at a quarter of the
     request is asked for again after ``check_s``."""
-    from links.fc_rates import StreamRates
+    from links import StreamRates
 
     caplog.set_level(logging.WARNING, logger="links")
     rates = StreamRates({"imu": 400.0, "attitude": 100.0}, tolerance=0.5, check_s=5.0, warn_ratio=0.9, t0=0.0)
