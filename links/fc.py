@@ -6,7 +6,8 @@ be recorded, and for ``udpin`` mavutil remembers every sender (``recvfrom``) as 
 writes go to — stamps their arrival, runs :class:`~links.fc_decoder.FcDecoder` and hands
 ``Chunk("fc", t, data, measurements)`` to the sink. A service thread sends our HEARTBEAT
 (MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID), watches the FC's heartbeat (link
-lost after ``heartbeat_timeout_s``), asks for the IMU and attitude streams with
+lost after ``heartbeat_timeout_s``), sends TIMESYNC requests (links/timesync.py; the FC's
+own requests are answered by the reader at once), asks for the IMU and attitude streams with
 MAV_CMD_SET_MESSAGE_INTERVAL on first contact, after a link loss, after an FC reboot (its
 clock going back) and when the rate seen is far off, and retransmits unacknowledged
 commands (MAVLink command protocol: same command, ``confirmation`` + 1).
@@ -39,10 +40,12 @@ from estimator.measurements import AttitudeSample, ImuSample
 
 from .base import Chunk, Clock, Sink
 from .fc_connection import MavlinkEndpoint, parse_connection
-from .fc_decoder import (
-    PX4_MODES, CommandAck, FcDecoder, FcDecoderConfig, FcStatus, advance_signing, enable_signing, load_signing_key,
-    signing_timestamp,
-)
+from .fc_decoder import FcDecoder, FcDecoderConfig
+from .fc_messages import CommandAck, FcStatus, TimesyncRequest
+from .fc_rates import StreamRates
+from .forward import ForwardConfig, Forwarder
+from .px4 import PX4_MODES
+from .signing import advance_signing, enable_signing, load_signing_key, signing_timestamp
 from .frames import flu_to_frd
 
 _log = logging.getLogger(__name__)
@@ -51,7 +54,6 @@ LINK_NAME = "fc"
 _OPEN_ERRORS = (OSError, serial.SerialException, ValueError)
 _READ_SIZE = 4096  # stream reads; a UDP recv returns one whole datagram whatever is asked
 _TICK_S = 0.02  # service thread period: heartbeat, link watch, rates, command retries
-_RATE_WINDOW_S = 1.0
 _FORCE_DISARM = 21196.0  # MAV_CMD_COMPONENT_ARM_DISARM param2 magic: disarm even in flight
 _SIGNING_LINK_ID = 0  # our one link; a restart continues the stream with later (wall-clock) timestamps
 
@@ -67,7 +69,10 @@ class FcLinkConfig:
     after this long without its HEARTBEAT. ``imu_rate_hz`` / ``attitude_rate_hz``: HIGHRES_IMU
     and ATTITUDE_QUATERNION rates requested (0: leave the FC's own); re-requested when the
     rate measured over a second is off by more than ``rate_tolerance`` (relative), at most every
-    ``rate_check_s``. ``command_retry_s`` / ``command_attempts``: a command without an ack is
+    ``rate_check_s``. A delivered IMU rate below ``imu_rate_warn_ratio`` × the request (PX4
+    sends HIGHRES_IMU at most at its ``IMU_INTEG_RATE``) is logged as a warning once per
+    connection; the rate as delivered is ``FcLink.imu_rate_delivered_hz``.
+    ``command_retry_s`` / ``command_attempts``: a command without an ack is
     sent again after this long, this many times in all. ``reconnect_min_s``..``reconnect_max_s``:
     exponential backoff while a device cannot be opened. ``poll_s``: the reader's wait for
     data (bounds ``stop``). ``silence_reopen_s``: a serial port silent this long is reopened
@@ -82,6 +87,9 @@ class FcLinkConfig:
     behind the newest accepted) and only frames correctly signed with it are accepted
     (``FcDecoder``; the others are counted and dropped). Only the path is configuration:
     the key itself is in no config dump, repr, health, counter, log or recording.
+
+    ``forward``: ground-station endpoints the FC's frames are routed to and from
+    (links/forward.py; none by default).
     """
 
     connection: str = "udpin://0.0.0.0:14540"
@@ -94,6 +102,7 @@ class FcLinkConfig:
     attitude_rate_hz: float = field(default=100.0, metadata={"range": (0.0, 1000.0), "unit": "Hz"})
     rate_tolerance: float = field(default=0.5, metadata={"range": (0.01, 10.0)})
     rate_check_s: float = field(default=5.0, metadata={"range": (1.0, 3600.0), "unit": "s"})
+    imu_rate_warn_ratio: float = field(default=0.9, metadata={"range": (0.0, 1.0)})
     command_retry_s: float = field(default=0.5, metadata={"range": (0.01, 10.0), "unit": "s"})
     command_attempts: int = field(default=3, metadata={"range": (1, 20)})
     reconnect_min_s: float = field(default=0.1, metadata={"range": (0.001, 60.0), "unit": "s"})
@@ -102,6 +111,7 @@ class FcLinkConfig:
     silence_reopen_s: float = field(default=5.0, metadata={"range": (0.1, 600.0), "unit": "s"})
     signing_key_file: str | None = None
     decoder: FcDecoderConfig = field(default_factory=FcDecoderConfig)
+    forward: ForwardConfig = field(default_factory=ForwardConfig)
 
     def __post_init__(self) -> None:
         parse_connection(self.connection, self.baudrate)  # a bad string stops start-up, named
@@ -166,6 +176,10 @@ class FcLink:
         if key is not None:
             enable_signing(self._mav, key, _SIGNING_LINK_ID)
             _log.info("fc: MAVLink 2 signing on (key from %s)", config.signing_key_file)
+        self.forwarder: Forwarder | None = None
+        if config.forward.endpoints:
+            self.forwarder = Forwarder(config.forward, self.send_raw, self._companion_flying, signing=key is not None)
+            self.decoder.collect_frames = True
         self._conn = None
         self._io_lock = threading.Lock()  # the connection (recv and write) and the encoder's seq
         self._acks = threading.Condition()  # pending commands and ack bookkeeping
@@ -177,22 +191,19 @@ class FcLink:
         self._status: FcStatus | None = None
         self._connected = False
         self._seen_clock_resets = 0
-        self._last_interval_request_t: float | None = None
         self._pending: dict[int, list[_Pending]] = {}
         self._final_acks: dict[int, int] = {}  # command -> number of final acks seen
         self._last_result: dict[int, int] = {}
         self._ack_mark: dict[int, int] = {}  # command -> final acks seen when last sent
-        self._totals = {"imu": 0, "attitude": 0, "heartbeat": 0}  # written by the reader only
-        self._window_totals = dict(self._totals)
-        self._window_t = self._t0
-        self._window_after_request = False
-        self.rates_hz: dict[str, float] = dict.fromkeys(self._totals, 0.0)
-        """Measured over the last full second: ``imu``, ``attitude``, ``heartbeat``."""
+        self.stream_rates = StreamRates({"imu": config.imu_rate_hz, "attitude": config.attitude_rate_hz},
+                                 config.rate_tolerance, config.rate_check_s, config.imu_rate_warn_ratio, self._t0)
+        self._next_timesync: float | None = None
         self._counters = dict.fromkeys((
             "bytes", "chunks", "opens", "reconnects", "open_failures", "decoder_errors", "sink_errors",
             "heartbeats_sent", "setpoints_sent", "setpoints_rejected", "commands_sent", "commands_acked",
             "commands_denied", "command_retries", "command_timeouts", "interval_requests",
-            "interval_rerequests", "link_lost", "send_dropped", "write_errors"), 0)
+            "interval_rerequests", "link_lost", "send_dropped", "write_errors", "timesync_requests",
+            "timesync_answered"), 0)
 
     # -- state --
 
@@ -229,9 +240,13 @@ class FcLink:
     def health(self) -> dict:
         """``state`` (``no_device`` | ``waiting`` for a first heartbeat | ``connected`` |
         ``lost``), ``connection``, ``target``, ``armed``, ``mode``, ``system_status``,
-        ``heartbeat_age_s``, ``last_data_age_s``, ``rates_hz``, ``clock_offset_s``,
-        ``signing`` (frames signed and verified), ``counters``, ``messages`` (valid frames by
-        name)."""
+        ``heartbeat_age_s``, ``last_data_age_s``, ``rates_hz``, ``imu_rate_requested_hz`` /
+        ``imu_rate_delivered_hz`` (:attr:`imu_rate_delivered_hz`), ``clock_offset_s`` (of the
+        lower envelope), ``clock_source`` (``timesync`` | ``envelope``: which map stamps the
+        FC's measurements now), ``timesync`` (``TimeSync.health``: ``converged``, ``offset_s``
+        FC − local, ``skew_ppm``, ``rtt_ms_median``/``rtt_ms_p99`` ...), ``signing`` (frames
+        signed and verified), ``forward`` (``Forwarder.health``, None without endpoints),
+        ``counters``, ``messages`` (valid frames by name)."""
         now = self._clock()
         status, last_hb, last_data = self._status, self._last_heartbeat_t, self._last_data_t
         if self._conn is None:
@@ -250,11 +265,27 @@ class FcLink:
             "heartbeat_age_s": None if last_hb is None else now - last_hb,
             "last_data_age_s": None if last_data is None else now - last_data,
             "rates_hz": dict(self.rates_hz),
+            "imu_rate_requested_hz": self.config.imu_rate_hz,
+            "imu_rate_delivered_hz": self.imu_rate_delivered_hz,
             "clock_offset_s": self.decoder.clock.offset,
+            "clock_source": self.decoder.clock.source,
+            "timesync": self.decoder.timesync.health(),
             "signing": self._signing,
+            "forward": None if self.forwarder is None else self.forwarder.health(),
             "counters": self.counters,
             "messages": dict(self.decoder.message_counts),
         }
+
+    @property
+    def rates_hz(self) -> dict[str, float]:
+        """Measured over the last full second: ``imu``, ``attitude``, ``heartbeat``."""
+        return self.stream_rates.rates_hz
+
+    @property
+    def imu_rate_delivered_hz(self) -> float | None:
+        """HIGHRES_IMU rate the FC delivers (Hz; links/fc_rates.py), None before it is
+        measured: what sizes anything kept per IMU sample (the estimator's delay history)."""
+        return self.stream_rates.imu_delivered_hz
 
     # -- lifecycle --
 
@@ -263,6 +294,8 @@ class FcLink:
         if any(t.is_alive() for t in self._threads):
             return
         self._stopping.clear()
+        if self.forwarder is not None:
+            self.forwarder.start()  # a forward port that cannot be bound stops the start here
         self._threads = [threading.Thread(target=self._read_loop, name="fc-reader", daemon=True),
                          threading.Thread(target=self._service_loop, name="fc-service", daemon=True)]
         for t in self._threads:
@@ -275,6 +308,8 @@ class FcLink:
             t.join(timeout=self.config.poll_s + 1.0)
             if t.is_alive():
                 _log.warning("fc: thread %s did not stop in time", t.name)
+        if self.forwarder is not None:
+            self.forwarder.stop()
         self._close()
 
     # -- sending (any thread, non-blocking) --
@@ -359,12 +394,29 @@ class FcLink:
             self._counters["commands_sent"] += 1
         return self._send(mavlink.MAVLink_command_long_message(target[0], target[1], command, 0, *params))
 
+    def send_raw(self, frame: bytes) -> bool:
+        """Write a whole frame as it is (a ground station's, forwarded): neither re-signed nor
+        renumbered, so the FC checks its sender's signature and sequence. False when not
+        written (no connection, no UDP peer yet, a write error)."""
+        with self._io_lock:
+            conn = self._conn
+            if conn is None or (getattr(conn, "udp_server", False) and not conn.clients):
+                return False
+            return conn.write(frame) != -1
+
+    def _companion_flying(self) -> bool:
+        """Armed in OFFBOARD: the companion's setpoints fly the vehicle."""
+        s = self._status
+        return s is not None and s.armed and s.mode == "OFFBOARD"
+
     def _drop(self) -> bool:
         with self._io_lock:
             self._counters["send_dropped"] += 1
         return False
 
     def _send(self, msg) -> bool:
+        """Pack and write ``msg`` (or what the callable ``msg`` builds, inside the lock: a
+        time stamp in it is then taken right before the write)."""
         with self._io_lock:
             conn = self._conn
             if conn is None or (getattr(conn, "udp_server", False) and not conn.clients):
@@ -372,12 +424,15 @@ class FcLink:
                 return False
             if self._signing:
                 advance_signing(self._mav, signing_timestamp(self._wall_clock()), self.decoder.signing_timestamp)
-            buf = msg.pack(self._mav)
+            buf = (msg() if callable(msg) else msg).pack(self._mav)
             self._mav.seq = (self._mav.seq + 1) % 256
             if conn.write(buf) == -1:  # mavserial's failure value; sockets swallow their errors
                 self._counters["write_errors"] += 1
                 return False
             return True
+
+    def _clock_ns(self) -> int:
+        return int(self._clock() * 1e9)
 
     def _time_boot_ms(self) -> int:
         return int((self._clock() - self._t0) * 1000.0) & 0xFFFFFFFF
@@ -455,13 +510,23 @@ class FcLink:
             self._counters["decoder_errors"] += 1
             _log.exception("fc: decoder failed")
             measurements = ()
+        if any(isinstance(m, TimesyncRequest) for m in measurements):
+            # Answered first, with the time of the answer: the FC takes our stamp as read half
+            # way through its round trip, so every delay before it counts against the sync.
+            for m in measurements:
+                if isinstance(m, TimesyncRequest) and self._send(
+                        lambda ts1=m.ts1: mavlink.MAVLink_timesync_message(self._clock_ns(), ts1)):
+                    self._counters["timesync_answered"] += 1
+            measurements = tuple(m for m in measurements if not isinstance(m, TimesyncRequest))
+        if self.forwarder is not None:
+            self.forwarder.from_fc(self.decoder.frames)
         for m in measurements:
             if isinstance(m, ImuSample):
-                self._totals["imu"] += 1
+                self.stream_rates.count("imu")
             elif isinstance(m, AttitudeSample):
-                self._totals["attitude"] += 1
+                self.stream_rates.count("attitude")
             elif isinstance(m, FcStatus):
-                self._totals["heartbeat"] += 1
+                self.stream_rates.count("heartbeat")
                 self._status, self._last_heartbeat_t = m, m.t
             elif isinstance(m, CommandAck):
                 self._on_ack(m)
@@ -496,7 +561,11 @@ class FcLink:
                 next_heartbeat = now + 1.0 / self.config.heartbeat_hz
                 self._send_heartbeat()
             self._watch_link(now)
-            self._watch_rates(now)
+            self._send_timesync(now)
+            if self.stream_rates.update(now, self._connected):
+                _log.info("fc: rates far from requested (%s): requesting again", self.stream_rates.rates_hz)
+                self._counters["interval_rerequests"] += 1
+                self._request_streams(now)
             self._retry_commands(now)
 
     def _send_heartbeat(self) -> None:
@@ -504,6 +573,18 @@ class FcLink:
                                                 0, 0, mavlink.MAV_STATE_ACTIVE, 3)
         if self._send(msg):
             self._counters["heartbeats_sent"] += 1
+
+    def _send_timesync(self, now: float) -> None:
+        hz = self.config.decoder.timesync.rate_hz
+        if hz <= 0 or self.decoder.target is None:
+            return
+        due = self._next_timesync
+        if due is not None and now < due:
+            return
+        # On the grid, not from now: the 20 ms service tick would otherwise stretch the period.
+        self._next_timesync = now + 1.0 / hz if due is None or now - due > 1.0 / hz else due + 1.0 / hz
+        if self._send(lambda: mavlink.MAVLink_timesync_message(0, self._clock_ns())):
+            self._counters["timesync_requests"] += 1
 
     def _watch_link(self, now: float) -> None:
         connected = self.connected
@@ -521,32 +602,11 @@ class FcLink:
         self._seen_clock_resets = resets
 
     def _request_streams(self, now: float) -> None:
-        self._last_interval_request_t = now
-        self._window_after_request = False  # the window running now began before the request
+        self.stream_rates.requested_now(now)
         for msg_id, hz in ((mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, self.config.imu_rate_hz),
                            (mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, self.config.attitude_rate_hz)):
             if hz > 0:
                 self.request_message_interval(msg_id, hz)
-
-    def _watch_rates(self, now: float) -> None:
-        span = now - self._window_t
-        if span < _RATE_WINDOW_S:
-            return
-        totals = dict(self._totals)
-        self.rates_hz = {k: (totals[k] - self._window_totals[k]) / span for k in totals}
-        measured_after_request = self._window_after_request
-        self._window_totals, self._window_t, self._window_after_request = totals, now, True
-        last = self._last_interval_request_t
-        if not (self._connected and measured_after_request and last is not None
-                and now - last >= self.config.rate_check_s):
-            return
-        c = self.config
-        off = [name for name, want in (("imu", c.imu_rate_hz), ("attitude", c.attitude_rate_hz))
-               if want > 0 and abs(self.rates_hz[name] - want) > c.rate_tolerance * want]
-        if off:
-            _log.info("fc: %s rate far from requested (%s): requesting again", ", ".join(off), self.rates_hz)
-            self._counters["interval_rerequests"] += 1
-            self._request_streams(now)
 
     def _retry_commands(self, now: float) -> None:
         target = self.decoder.target

@@ -2,6 +2,7 @@
 against a minimal fake PX4 over loopback UDP (and a serial pty that vanishes)."""
 from __future__ import annotations
 
+import logging
 import os
 import pty
 import select
@@ -19,8 +20,8 @@ from estimator.measurements import AttitudeSample, ImuSample
 from links.base import Chunk
 from links.fc import FcLink, FcLinkConfig
 from links.fc_connection import parse_connection
-from links.fc_decoder import (PX4_MODES, CommandAck, FcClock, FcClockConfig, FcDecoder, FcDecoderConfig,
-                              FcLocalPosition, FcStatus, FcText, px4_custom_mode, px4_mode_name)
+from links import (PX4_MODES, CommandAck, FcClock, FcClockConfig, FcDecoder, FcDecoderConfig, FcLocalPosition,
+                   FcStatus, FcText, px4_custom_mode, px4_mode_name)
 from links.frames import q_ned_frd_to_enu_flu
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
@@ -707,8 +708,10 @@ def test_link_against_the_virtual_vehicle():
         rows = [(c.t, m) for c in chunks[n0:] for m in c.measurements if isinstance(m, ImuSample)][-400:]
         t = np.array([m.t for _, m in rows])
         assert np.median(np.diff(t)) == pytest.approx(1 / 400, rel=0.01)  # 400 Hz on the FC's clock
+        # Mapped with TIMESYNC, the lag is the vehicle's true send latency (tens of ms on a
+        # loaded machine): never negative, within the envelope map's bound.
         lag = np.array([arrival - m.t for arrival, m in rows])
-        assert lag.min() >= 0.0 and np.median(lag) < 0.01
+        assert lag.min() >= 0.0 and lag.max() <= 2.05
         np.testing.assert_allclose(np.mean([m.accel for _, m in rows], axis=0), [0, 0, 9.81], atol=0.1)
         att = [m for c in chunks for m in c.measurements if isinstance(m, AttitudeSample)][-1]
         assert abs(float(att.q @ np.array([1.0, 0, 0, 0]))) == pytest.approx(1.0, abs=1e-3)
@@ -733,3 +736,34 @@ def test_link_against_the_virtual_vehicle():
         vehicle.stop()
         link.stop()
         gcs.close()
+
+
+def test_delivered_imu_rate_and_the_imu_integ_rate_warning(caplog):
+    """PX4 SITL caps HIGHRES_IMU at IMU_INTEG_RATE (248 Hz for 400 asked): the delivered rate
+    is the median of five one-second windows after the request, warned about once (naming
+    the parameter), not re-requested (within ``tolerance``); a stream at a quarter of the
+    request is asked for again after ``check_s``."""
+    from links import StreamRates
+
+    caplog.set_level(logging.WARNING, logger="links")
+    rates = StreamRates({"imu": 400.0, "attitude": 100.0}, tolerance=0.5, check_s=5.0, warn_ratio=0.9, t0=0.0)
+    rates.requested_now(0.0)
+    again = []
+    for k in range(1, 8 * 248 + 1):
+        rates.count("imu")
+        if k % 248 == 0:
+            for _ in range(100):
+                rates.count("attitude")
+            again += rates.update(k / 248, connected=True)
+    assert rates.imu_delivered_hz == pytest.approx(248.0) and again == []
+    warnings = [r.getMessage() for r in caplog.records if "IMU_INTEG_RATE" in r.getMessage()]
+    assert len(warnings) == 1 and "248 Hz" in warnings[0]
+
+    slow = StreamRates({"imu": 400.0}, tolerance=0.5, check_s=5.0, warn_ratio=0.9, t0=0.0)
+    slow.requested_now(0.0)
+    asked = []
+    for second in range(1, 8):
+        for _ in range(100):
+            slow.count("imu")
+        asked.append(slow.update(float(second), connected=True))
+    assert asked[:4] == [[]] * 4 and ["imu"] in asked[4:]
