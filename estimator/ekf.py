@@ -153,52 +153,107 @@ def _matrix_rows(q: tuple) -> list:
     ]
 
 
-def predict_mean(x: State, u0: Imu, u1: Imu, dt: float) -> tuple[State, list, tuple]:
-    """Propagate the nominal state over one IMU interval.
+Delta = tuple
+"""IMU increments over one filter interval, integrated from the raw samples in the body
+frame at the interval's start: ``(qw, qx, qy, qz, vx, vy, vz, px, py, pz, T)`` — the
+rotation over the interval (a unit quaternion), the velocity and position increments
+of the specific force (m/s, m) and the interval length ``T`` (s). Raw, i.e. without the
+biases: the replay applies whatever bias estimate the state has then."""
 
-    Returns ``(x1, R_mid, a_w)``: the new state, the mid-interval rotation (flat row-major
-    list of 9) and the bias-corrected specific force in world (3-tuple); the latter two
-    are the linearisation point of the transition matrix. Rotating the mean specific force
-    with the mid-interval attitude makes the velocity step second-order accurate. Written
-    out in scalars: this runs once per IMU sample and per re-propagated sample.
+DELTA_ZERO: Delta = (1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+def integrate(d: Delta, u0: Imu, u1: Imu, dt: float) -> Delta:
+    """``d`` extended by one IMU step from sample ``u0`` to ``u1`` (``dt`` s apart).
+
+    The step uses the mean of the two samples (trapezoidal rule) and rotates the mean
+    specific force with the mid-step attitude, composing the rotation of every sample
+    exactly: integrated at the sample rate like this, the increments need no coning or
+    sculling correction (those approximate this composition when only summed increments
+    are available, EKF2's case). Scalars: this runs once per IMU sample.
     """
-    px, py, pz, vx, vy, vz, qw, qx, qy, qz, bgx, bgy, bgz, bax, bay, baz = x
-    # Half-interval rotation of the mean rate: dq = Exp(ω̄ dt / 2).
+    qw, qx, qy, qz, vx, vy, vz, px, py, pz, T = d
     hd = 0.5 * dt
-    rx = hd * (0.5 * (u0[0] + u1[0]) - bgx)
-    ry = hd * (0.5 * (u0[1] + u1[1]) - bgy)
-    rz = hd * (0.5 * (u0[2] + u1[2]) - bgz)
-    dw, dx, dy, dz = quat_exp(rx, ry, rz)
-    # q_mid = q ⊗ dq, q1 = q_mid ⊗ dq
+    dw, dx, dy, dz = quat_exp(hd * (u0[0] + u1[0]) * 0.5, hd * (u0[1] + u1[1]) * 0.5, hd * (u0[2] + u1[2]) * 0.5)
     mw = qw * dw - qx * dx - qy * dy - qz * dz
     mx = qw * dx + qx * dw + qy * dz - qz * dy
     my = qw * dy - qx * dz + qy * dw + qz * dx
     mz = qw * dz + qx * dy - qy * dx + qz * dw
+    R = _matrix_rows((mw, mx, my, mz))
+    ax = 0.5 * (u0[3] + u1[3])
+    ay = 0.5 * (u0[4] + u1[4])
+    az = 0.5 * (u0[5] + u1[5])
+    fx = (R[0] * ax + R[1] * ay + R[2] * az) * dt
+    fy = (R[3] * ax + R[4] * ay + R[5] * az) * dt
+    fz = (R[6] * ax + R[7] * ay + R[8] * az) * dt
     ew = mw * dw - mx * dx - my * dy - mz * dz
     ex = mw * dx + mx * dw + my * dz - mz * dy
     ey = mw * dy - mx * dz + my * dw + mz * dx
     ez = mw * dz + mx * dy - my * dx + mz * dw
     n = 1.0 / math.sqrt(ew * ew + ex * ex + ey * ey + ez * ez)
+    return (ew * n, ex * n, ey * n, ez * n, vx + fx, vy + fy, vz + fz,
+            px + vx * dt + fx * hd, py + vy * dt + fy * hd, pz + vz * dt + fz * hd, T + dt)
+
+
+def predict_mean(x: State, d: Delta) -> tuple[State, list, tuple]:
+    """Propagate the nominal state over one filter interval of increments ``d``.
+
+    Returns ``(x1, R_mid, a_w)``: the new state, the mid-interval rotation (flat row-major
+    list of 9) and the bias-corrected mean specific force in world (3-tuple), the
+    linearisation point of the transition matrix. The biases enter to first order, split
+    symmetrically about the interval (``q1 = q Exp(-b_g T/2) ΔR Exp(-b_g T/2)``, the
+    accelerometer bias rotated with the mid-interval attitude), which for a one-sample
+    interval is the trapezoidal step with bias-corrected samples to second order.
+    """
+    px, py, pz, vx, vy, vz, qw, qx, qy, qz, bgx, bgy, bgz, bax, bay, baz = x
+    rw, rx, ry, rz, dvx, dvy, dvz, dpx, dpy, dpz, T = d
+    bw, bx, by, bz = quat_exp(-0.5 * T * bgx, -0.5 * T * bgy, -0.5 * T * bgz)
+    # q_a = q ⊗ Exp(-b_g T/2): the start attitude the raw increments are applied to.
+    aw = qw * bw - qx * bx - qy * by - qz * bz
+    ax = qw * bx + qx * bw + qy * bz - qz * by
+    ay = qw * by - qx * bz + qy * bw + qz * bx
+    az = qw * bz + qx * by - qy * bx + qz * bw
+    # Half of ΔR (the interval is far below a half turn, so rw > -1).
+    s = 1.0 / math.sqrt(2.0 * (1.0 + rw))
+    hw, hx, hy, hz = (1.0 + rw) * s, rx * s, ry * s, rz * s
+    mw = aw * hw - ax * hx - ay * hy - az * hz
+    mx = aw * hx + ax * hw + ay * hz - az * hy
+    my = aw * hy - ax * hz + ay * hw + az * hx
+    mz = aw * hz + ax * hy - ay * hx + az * hw
+    A = _matrix_rows((aw, ax, ay, az))
     R = _matrix_rows((mw, mx, my, mz))
-    ax = 0.5 * (u0[3] + u1[3]) - bax
-    ay = 0.5 * (u0[4] + u1[4]) - bay
-    az = 0.5 * (u0[5] + u1[5]) - baz
-    awx = R[0] * ax + R[1] * ay + R[2] * az
-    awy = R[3] * ax + R[4] * ay + R[5] * az
-    awz = R[6] * ax + R[7] * ay + R[8] * az
-    gz = awz - GRAVITY
-    hdt2 = hd * dt
+    rbx = R[0] * bax + R[1] * bay + R[2] * baz
+    rby = R[3] * bax + R[4] * bay + R[5] * baz
+    rbz = R[6] * bax + R[7] * bay + R[8] * baz
+    dvwx = A[0] * dvx + A[1] * dvy + A[2] * dvz - rbx * T
+    dvwy = A[3] * dvx + A[4] * dvy + A[5] * dvz - rby * T
+    dvwz = A[6] * dvx + A[7] * dvy + A[8] * dvz - rbz * T
+    hT2 = 0.5 * T * T
+    # q1 = q_mid ⊗ ΔR^½ ⊗ Exp(-b_g T/2)
+    ew = mw * hw - mx * hx - my * hy - mz * hz
+    ex = mw * hx + mx * hw + my * hz - mz * hy
+    ey = mw * hy - mx * hz + my * hw + mz * hx
+    ez = mw * hz + mx * hy - my * hx + mz * hw
+    fw = ew * bw - ex * bx - ey * by - ez * bz
+    fx = ew * bx + ex * bw + ey * bz - ez * by
+    fy = ew * by - ex * bz + ey * bw + ez * bx
+    fz = ew * bz + ex * by - ey * bx + ez * bw
+    n = 1.0 / math.sqrt(fw * fw + fx * fx + fy * fy + fz * fz)
     x1 = (
-        px + vx * dt + awx * hdt2, py + vy * dt + awy * hdt2, pz + vz * dt + gz * hdt2,
-        vx + awx * dt, vy + awy * dt, vz + gz * dt,
-        ew * n, ex * n, ey * n, ez * n,
+        px + vx * T + A[0] * dpx + A[1] * dpy + A[2] * dpz - rbx * hT2,
+        py + vy * T + A[3] * dpx + A[4] * dpy + A[5] * dpz - rby * hT2,
+        pz + vz * T + A[6] * dpx + A[7] * dpy + A[8] * dpz - rbz * hT2 - GRAVITY * hT2,
+        vx + dvwx, vy + dvwy, vz + dvwz - GRAVITY * T,
+        fw * n, fx * n, fy * n, fz * n,
         bgx, bgy, bgz, bax, bay, baz,
     )
-    return x1, R, (awx, awy, awz)
+    iT = 1.0 / T
+    return x1, R, (dvwx * iT, dvwy * iT, dvwz * iT)
 
 
-def _transition_basis() -> tuple[np.ndarray, np.ndarray]:
-    """Φ as a linear map of the 28-vector ``[R, A, A R, 1]`` (R row-major, A = [a_w]x).
+def _transition_basis() -> np.ndarray:
+    """Φ as a bilinear map of ``[R, A, A R, 1]`` (28,; R row-major, A = [a_w]x) and the
+    powers ``[1, dt, dt²/2, dt³/6]``.
 
     The exact exponential of the constant-coefficient error dynamics over dt (F is
     nilpotent of order 4) is ``I`` plus::
@@ -207,30 +262,25 @@ def _transition_basis() -> tuple[np.ndarray, np.ndarray]:
         Φ_θbg = -R dt
         Φ_vθ = -A dt     Φ_vbg = A R dt²/2  Φ_vba = -R dt
 
-    Returns its entries as rows ``(flat Φ index, source index, sign, power of dt)``;
-    scaled by ``sign dt^power / power!`` they form a (225, 28) matrix, so building Φ is one
-    matrix-vector product written straight into Φ's buffer.
+    Returns the (4 · 225, 28) matrix whose block ``k`` holds the signed coefficients of
+    ``dt^k / k!``: Φ is then two small products and needs no per-dt cache.
     """
     blocks = [  # (row block, col block, source 0=R 1=A 2=AR, sign, dt power)
         (0, 1, 1, -1.0, 2), (0, 3, 2, 1.0, 3), (0, 4, 0, -1.0, 2),
         (1, 3, 0, -1.0, 1),
         (2, 1, 1, -1.0, 1), (2, 3, 2, 1.0, 2), (2, 4, 0, -1.0, 1),
     ]
-    entries = []
+    B = np.zeros((4, N_ERR * N_ERR, 28))
+    i, j = np.meshgrid(np.arange(3), np.arange(3), indexing="ij")
     for rb, cb, s, sign, power in blocks:
-        for i in range(3):
-            for j in range(3):
-                entries.append(((3 * rb + i) * N_ERR + 3 * cb + j, 9 * s + 3 * i + j, sign, power))
-    for i in range(3):
-        entries.append((i * N_ERR + 6 + i, 27, 1.0, 1))  # Φ_pv = I dt
-    for i in range(N_ERR):
-        entries.append((i * N_ERR + i, 27, 1.0, 0))  # the identity
-    return np.array(entries)
+        B[power, ((3 * rb + i) * N_ERR + 3 * cb + j).ravel(), (9 * s + 3 * i + j).ravel()] = sign
+    d = np.arange(3)
+    B[1, d * N_ERR + 6 + d, 27] = 1.0  # Φ_pv = I dt
+    B[0, np.arange(N_ERR) * (N_ERR + 1), 27] = 1.0  # the identity
+    return B.reshape(4 * N_ERR * N_ERR, 28)
 
 
-DT_CACHE_SIZE = 32  # distinct step lengths kept per cache (~1.7 MB for the transition bases)
-
-_PHI_ENTRIES = _transition_basis()
+_PHI_BASIS = _transition_basis()
 
 
 class ErrorStateEKF:
@@ -243,10 +293,19 @@ class ErrorStateEKF:
 
     def __init__(self, noise: NoiseParams):
         self.noise = noise
-        self._phi = np.eye(N_ERR)
-        self._phi_flat = self._phi.reshape(-1)  # a view: writing it writes Φ
-        self._basis_cache: dict[float, np.ndarray] = {}
-        self._q_cache: dict[float, np.ndarray] = {}
+        # Q(dt) = [dt, dt², dt³] @ _q_basis (flat): the process noise of any step length.
+        n = noise
+        sa2, sg2 = n.accel_noise ** 2, n.gyro_noise ** 2
+        eye = np.eye(3)
+        Q = np.zeros((3, N_ERR, N_ERR))
+        Q[0, P_, P_] = n.position_walk ** 2 * eye
+        Q[2, P_, P_] = sa2 / 3.0 * eye
+        Q[1, P_, V] = Q[1, V, P_] = sa2 / 2.0 * eye
+        Q[0, TH, TH] = (sg2 + n.attitude_walk ** 2) * eye
+        Q[0, V, V] = (sa2 + n.velocity_walk ** 2) * eye
+        Q[0, BG, BG] = n.gyro_bias_walk ** 2 * eye
+        Q[0, BA, BA] = n.accel_bias_walk ** 2 * eye
+        self._q_basis = Q.reshape(3, N_ERR * N_ERR)
 
     def process_noise(self, dt: float) -> np.ndarray:
         """Discrete process noise (15, 15) of one step.
@@ -254,58 +313,31 @@ class ErrorStateEKF:
         The IMU white noise is isotropic, so in the world-frame error it is attitude
         independent: ``Q_θθ = σ_g² dt I``, ``Q_vv = σ_a² dt I``, ``Q_pv = σ_a² dt²/2 I``,
         ``Q_pp = σ_a² dt³/3 I``; bias random walks ``σ² dt``. Terms of order σ_bg² dt² are
-        dropped (1e-9 of the kept ones). Cached per dt (timestamps quantised to µs give a
-        handful of distinct values; every ``state_at`` between two IMU samples is a new one,
-        so the cache keeps the newest ``DT_CACHE_SIZE``: cleared at 257 instead, the basis
-        cache alone swung between 0 and 12 MB every 2.6 s of 100 Hz ticks).
+        dropped (1e-9 of the kept ones).
         """
-        Q = self._q_cache.get(dt)
-        if Q is None:
-            if len(self._q_cache) >= DT_CACHE_SIZE:  # jittery timestamps: the oldest entry goes
-                del self._q_cache[next(iter(self._q_cache))]
-            d = dt
-            n = self.noise
-            sa2, sg2 = n.accel_noise ** 2, n.gyro_noise ** 2
-            Q = np.zeros((N_ERR, N_ERR))
-            eye = np.eye(3)
-            Q[P_, P_] = (sa2 * d ** 3 / 3.0 + n.position_walk ** 2 * d) * eye
-            Q[P_, V] = Q[V, P_] = sa2 * d * d / 2.0 * eye
-            Q[TH, TH] = (sg2 + n.attitude_walk ** 2) * d * eye
-            Q[V, V] = (sa2 + n.velocity_walk ** 2) * d * eye
-            Q[BG, BG] = n.gyro_bias_walk ** 2 * d * eye
-            Q[BA, BA] = n.accel_bias_walk ** 2 * d * eye
-            self._q_cache[dt] = Q
-        return Q
+        return np.dot((dt, dt * dt, dt * dt * dt), self._q_basis).reshape(N_ERR, N_ERR)
 
-    def transition(self, R: list, a_w: tuple, dt: float) -> np.ndarray:
+    @staticmethod
+    def transition(R: list, a_w: tuple, dt: float) -> np.ndarray:
         """Error-state transition Φ (15, 15) about rotation ``R`` (flat row-major list) and
-        world force ``a_w``. The returned array is reused: consume it before the next call."""
-        B = self._basis_cache.get(dt)
-        if B is None:
-            if len(self._basis_cache) >= DT_CACHE_SIZE:
-                del self._basis_cache[next(iter(self._basis_cache))]
-            flat, src, sign, power = _PHI_ENTRIES.T
-            B = np.zeros((N_ERR * N_ERR, 28))
-            B[flat.astype(int), src.astype(int)] = sign * dt ** power / np.array([math.factorial(int(k)) for k in power])
-            self._basis_cache[dt] = B
+        world force ``a_w``."""
         ax, ay, az = a_w
         # A R with A = [a]x, row by row: (a x column j of R) components.
-        np.dot(B, np.array(R + [
+        src = np.dot(_PHI_BASIS, R + [
             0.0, -az, ay, az, 0.0, -ax, -ay, ax, 0.0,
             ay * R[6] - az * R[3], ay * R[7] - az * R[4], ay * R[8] - az * R[5],
             az * R[0] - ax * R[6], az * R[1] - ax * R[7], az * R[2] - ax * R[8],
             ax * R[3] - ay * R[0], ax * R[4] - ay * R[1], ax * R[5] - ay * R[2],
             1.0,
-        ]), out=self._phi_flat)
-        return self._phi
+        ])
+        return np.dot((1.0, dt, 0.5 * dt * dt, dt * dt * dt / 6.0), src.reshape(4, -1)).reshape(N_ERR, N_ERR)
 
-    def predict(self, x: State, P: np.ndarray, u0: Imu, u1: Imu, dt: float) -> tuple[State, np.ndarray]:
-        """One IMU step: nominal mean and ``P1 = Φ P Φᵀ + Q(dt)`` (a new array)."""
-        x1, R, a_w = predict_mean(x, u0, u1, dt)
-        phi = self.transition(R, a_w, dt)
-        P1 = phi @ P @ phi.T
-        Q = self._q_cache.get(dt)
-        P1 += Q if Q is not None else self.process_noise(dt)
+    def predict(self, x: State, P: np.ndarray, d: Delta) -> tuple[State, np.ndarray]:
+        """One filter interval: nominal mean and ``P1 = Φ P Φᵀ + Q(T)`` (a new array)."""
+        x1, R, a_w = predict_mean(x, d)
+        phi = self.transition(R, a_w, d[10])
+        P1 = np.dot(np.dot(phi, P), phi.T)
+        P1 += self.process_noise(d[10])
         return x1, P1
 
     @staticmethod

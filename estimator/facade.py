@@ -50,6 +50,7 @@ class EstimatorConfig:
     mag_latency_s: float = field(default=0.0, metadata={"range": (0.0, 2.0)})
     attitude_latency_s: float = field(default=0.0, metadata={"range": (0.0, 2.0)})
     history_margin_s: float = field(default=0.1, metadata={"range": (0.0, 2.0)})
+    filter_rate_hz: float = field(default=0.0, metadata={"range": (0.0, 10000.0)})
     lever_arm_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     mag_declination_rad: float = field(default=0.0, metadata={"range": (-math.pi, math.pi)})
     mag_calibration: MagCalibration = field(default_factory=MagCalibration)
@@ -69,10 +70,16 @@ class EstimatorConfig:
         return self.noise if self.noise is not None else preset(self.preset)
 
     @property
+    def history_horizon_s(self) -> float:
+        """Time the history spans: the largest latency plus margin."""
+        return max(self.gnss_latency_s, self.mag_latency_s, self.attitude_latency_s) + self.history_margin_s
+
+    @property
     def history_capacity(self) -> int:
-        """Nodes kept: the largest latency plus margin at the IMU rate, plus one."""
-        horizon = max(self.gnss_latency_s, self.mag_latency_s, self.attitude_latency_s) + self.history_margin_s
-        return max(2, math.ceil(horizon * self.imu_rate_hz) + 1)
+        """Most nodes kept, a bound against floods only: the horizon at 4x the IMU rate (or
+        filter rate) asked for — FCs deliver other rates than asked (1000 Hz for 400),
+        and the history is bounded by time, not by this."""
+        return max(2, math.ceil(self.history_horizon_s * 4.0 * max(self.imu_rate_hz, self.filter_rate_hz)) + 1)
 
 
 class Estimator:
@@ -86,7 +93,9 @@ class Estimator:
         self._lever = np.asarray(config.lever_arm_m, dtype=float)
         gates = {k: InnovationGate(config.gate_probability, config.recovery_rejections, config.recovery_time_s)
                  for k in KINDS}
-        self._filter = DelayCompensatedFilter(ErrorStateEKF(noise), config.history_capacity, gates)
+        period = 1.0 / config.filter_rate_hz if config.filter_rate_hz > 0.0 else 0.0
+        self._filter = DelayCompensatedFilter(ErrorStateEKF(noise), config.history_horizon_s, config.history_capacity,
+                                              gates, period)
         self._aligner = Aligner(config.alignment, noise, self._lever, config.mag_calibration,
                                 config.mag_declination_rad, require_mag=config.use_mag)
         self._mag_tolerance = config.mag_norm_tolerance if config.mag_calibration.fitted else None
@@ -187,8 +196,7 @@ class Estimator:
         with self._lock:
             if not self._filter.started:
                 return None
-            node = self._filter.newest
-            return _nav_state(node.t, node.x, node.P, node.imu)
+            return _nav_state(*self._filter.latest())
 
     def state_at(self, t: float) -> NavState | None:
         """The estimate at time ``t``: from the history (propagated from the node before

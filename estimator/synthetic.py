@@ -231,17 +231,27 @@ def evaluate(estimator, run: SyntheticRun, record_every: int = 4) -> RunErrors:
     return RunErrors(run.t[idx], dp, euler, dth, dv, nees, np.sqrt(np.einsum("nii->ni", P)))
 
 
-def benchmark(seconds: float = 20.0, delay: float = 0.4) -> dict:
+def benchmark(seconds: float = 20.0, delay: float = 0.4, config=None, query_rate: float = 100.0) -> dict:
     """Wall-clock cost of the estimator on a synthetic race-like run: 400 Hz IMU, 5 Hz RTK
-    delayed by ``delay`` s, magnetometer every 0.44 s, FC attitude at 50 Hz (fused at
-    the configured 25 Hz). Returns ``ekf_realtime_factor`` (simulated s per wall s),
-    ``ekf_us_per_imu`` (propagation alone) and ``ekf_us_per_delayed_update`` (one delayed
-    fix including its re-propagation over ``delay`` s)."""
+    with velocity delayed by ``delay`` s, magnetometer every 0.44 s, FC attitude at 50 Hz
+    (fused at the configured 25 Hz), and a ``state_at`` at ``query_rate`` as the control
+    loop makes. ``config``: the estimator's (its latencies replaced), default
+    ``EstimatorConfig()``.
+
+    Returns ``ekf_realtime_factor`` (simulated s per wall s, everything included),
+    ``ekf_us_per_imu`` (one IMU sample), ``ekf_us_per_delayed_update`` (one delayed fix with
+    velocity: its fusion plus the replay it causes — which the next ``state_at`` runs — less
+    that query's median cost without a replay) and ``ekf_us_per_query`` (that median).
+    """
+    import dataclasses
+
     from .facade import Estimator, EstimatorConfig
 
-    spec = SyntheticSpec(duration=seconds, gnss_latency=delay)
+    spec = SyntheticSpec(duration=seconds, gnss_latency=delay, gnss_velocity_sigma=0.05)
     run = generate(spec)
-    est = Estimator(EstimatorConfig(gnss_latency_s=delay))
+    config = dataclasses.replace(config or EstimatorConfig(), gnss_latency_s=delay, mag_latency_s=0.0,
+                                 attitude_latency_s=0.0)
+    est = Estimator(config)
     samples = [s for _, s in run.events]
     j = 0
     while not est.aligned:  # alignment (collecting rest data) is not what is measured
@@ -249,19 +259,37 @@ def benchmark(seconds: float = 20.0, delay: float = 0.4) -> dict:
         j += 1
     t_start = est.state().t
     clock = time.perf_counter
-    cost = {ImuSample: 0.0, GnssFix: 0.0}
-    count = {ImuSample: 0, GnssFix: 0}
+    imu_cost, imu_count = 0.0, 0
+    fix_cost: list[float] = []  # each delayed fix: its add_gnss and the next query
+    query_cost: list[float] = []  # queries without a fix before them
+    after_fix = False
+    next_query = t_start
     wall0 = clock()
     for s in samples[j:]:
         c0 = clock()
         est.add(s)
-        kind = type(s)
-        if kind in cost:
-            cost[kind] += clock() - c0
-            count[kind] += 1
+        c1 = clock()
+        if isinstance(s, ImuSample):
+            imu_cost += c1 - c0
+            imu_count += 1
+            if s.t >= next_query:
+                next_query += 1.0 / query_rate
+                est.state_at(s.t)
+                c2 = clock()
+                if after_fix:
+                    fix_cost[-1] += c2 - c1
+                else:
+                    query_cost.append(c2 - c1)
+                after_fix = False
+        elif isinstance(s, GnssFix):
+            fix_cost.append(c1 - c0)
+            after_fix = True
     wall = clock() - wall0
+    query = float(np.median(query_cost)) if query_cost else 0.0
     return {
         "ekf_realtime_factor": (run.t[-1] - t_start) / wall,
-        "ekf_us_per_imu": cost[ImuSample] / max(count[ImuSample], 1) * 1e6,
-        "ekf_us_per_delayed_update": cost[GnssFix] / max(count[GnssFix], 1) * 1e6,
+        "ekf_us_per_imu": imu_cost / max(imu_count, 1) * 1e6,
+        "ekf_us_per_delayed_update": (float(np.mean(fix_cost)) - query) * 1e6 if fix_cost else float("nan"),
+        "ekf_us_per_query": query * 1e6,
+        "ekf_filter_rate_hz": config.filter_rate_hz,
     }

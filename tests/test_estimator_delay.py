@@ -1,5 +1,7 @@
 """Delay compensation: a delayed, out-of-order stream gives exactly the filter that was fed
-in validity order; the history is bounded and too-old data are dropped and counted."""
+in validity order, at a node per IMU sample and with IMU down-sampling; the history is
+bounded by time whatever rate the IMU is delivered at, and too-old data are dropped and
+counted."""
 from __future__ import annotations
 
 from dataclasses import replace
@@ -27,19 +29,21 @@ def _validity_order(events):
     return [s for *_, s in sorted(keyed, key=lambda k: k[:3])]
 
 
-def _started(run, t0=0.8) -> Estimator:
+def _started(run, t0=0.8, config: EstimatorConfig = CONFIG) -> Estimator:
     """An estimator initialised from the truth at ``t0`` (so both filters under comparison
     start identically; alignment itself sees data in arrival order)."""
     i = int(round(t0 * run.spec.imu_rate))
     imu = next(s for _, s in run.events if isinstance(s, ImuSample) and s.t == run.t[i])
     P0 = np.diag([1e-4] * 3 + [1e-4] * 3 + [1e-2] * 3 + [1e-5] * 3 + [1e-2] * 3)
-    est = Estimator(CONFIG)
+    est = Estimator(config)
     est.initialize(NavState(run.t[i], run.p[i], run.v[i], run.q[i], covariance=P0), imu)
     return est
 
 
-def test_delayed_fusion_equals_fusion_in_validity_order(run):
-    delayed, ordered = _started(run), _started(run)
+@pytest.mark.parametrize("filter_rate", [0.0, 100.0])
+def test_delayed_fusion_equals_fusion_in_validity_order(run, filter_rate):
+    config = replace(CONFIG, filter_rate_hz=filter_rate)
+    delayed, ordered = _started(run, config=config), _started(run, config=config)
     t0 = delayed.state().t
     events = [(a, s) for a, s in run.events if s.t > t0]
     probes = []
@@ -60,7 +64,34 @@ def test_delayed_fusion_equals_fusion_in_validity_order(run):
     ha, hb = delayed.health(), ordered.health()
     for kind in ("gnss", "gnss_velocity", "mag", "attitude"):
         assert ha[kind]["accepted"] == hb[kind]["accepted"] > 0
-    assert ha["replayed_steps"] > 100 * len(probes) and hb["replayed_steps"] < ha["replayed_steps"] / 10
+    # One replay per fix (position and velocity together) over its 0.4 s, not two.
+    nodes_per_s = filter_rate or SPEC.imu_rate
+    assert 0.25 * nodes_per_s * len(probes) < ha["replayed_steps"] < 0.7 * nodes_per_s * len(probes)
+    assert hb["replayed_steps"] < ha["replayed_steps"] / 10
+
+
+def test_replay_is_lazy_and_runs_once_per_query(run):
+    """Measurements arriving between two state queries are fused at once (their outcome is
+    known) but the re-propagation to now waits for the query, and runs once for all."""
+    est = _started(run)
+    t0 = est.state().t
+    events = [s for _, s in run.events if s.t > t0]
+    for s in events[:1500]:
+        est.add(s)
+    f = est._filter
+    steps = f.replayed_steps
+    now = est.state().t
+    fix = GnssFix(now - 0.3, run.p[int(round((now - 0.3) * 400))], np.full(3, 0.01), 4, velocity=np.zeros(2) + 3.0,
+                  velocity_sigma=0.05)
+    late_mag = next(s for s in events[1500:] if type(s).__name__ == "MagSample")
+    assert est.add_gnss(fix) in ("accepted", "rejected")
+    est.add(replace(late_mag, t=now - 0.1))
+    assert f.replayed_steps - steps < 0.25 * 400  # only up to the magnetometer's node
+    est.state_at(now)
+    assert 0.25 * 400 < f.replayed_steps - steps < 0.35 * 400  # then once to now
+    steps = f.replayed_steps
+    est.state_at(now)
+    assert f.replayed_steps == steps
 
 
 def test_zero_delay_is_the_plain_filter(run):
@@ -72,13 +103,15 @@ def test_zero_delay_is_the_plain_filter(run):
     assert est.health()["gnss"]["accepted"] > 30
 
 
-def test_history_is_bounded_and_old_data_dropped(run):
+def test_history_is_bounded_by_time_and_old_data_dropped(run):
     est = Estimator(CONFIG)
-    assert CONFIG.history_capacity == int(np.ceil((0.4 + 0.1) * 400)) + 1
     for _, s in run.events:
         est.add(s)
     h = est.health()
-    assert h["history_nodes"] == h["history_capacity"] == CONFIG.history_capacity
+    f = est._filter
+    assert CONFIG.history_horizon_s == pytest.approx(0.5)
+    span = f.nodes[-1].t - f.nodes[0].t
+    assert 0.5 <= span < 0.5 + 1.5 / 400 and h["history_nodes"] <= h["history_capacity"]
     now = est.state().t
     old = GnssFix(now - 0.6, np.zeros(3), np.full(3, 0.01), run.events[-1][1].fix_quality
                   if isinstance(run.events[-1][1], GnssFix) else 4)
@@ -87,6 +120,51 @@ def test_history_is_bounded_and_old_data_dropped(run):
     assert est.health()["gnss"]["dropped"] == before + 1
     assert est.state_at(now - 0.6) is None
     assert est.state_at(now - 0.45) is not None
+
+
+@pytest.mark.parametrize("delivered", [1000.0, 248.0])
+@pytest.mark.parametrize("filter_rate", [0.0, 100.0])
+def test_history_holds_the_delay_at_any_delivered_rate(delivered, filter_rate):
+    """An FC delivering 1000 Hz (or PX4 SITL 248 Hz) to an estimator configured for 400:
+    every 0.4 s late fix still lands in the history (a node count sized at the configured
+    rate dropped 27 of 29 at 1000 Hz)."""
+    spec = syn.SyntheticSpec(duration=7.0, imu_rate=delivered, gnss_latency=0.4, gnss_velocity_sigma=0.05, seed=5)
+    config = EstimatorConfig(gnss_latency_s=0.4, imu_rate_hz=400.0, filter_rate_hz=filter_rate)
+    est = Estimator(config)
+    summary = syn.evaluate(est, syn.generate(spec), record_every=max(1, int(delivered // 100))).summary(3.0)
+    h = est.health()
+    # Only the fixes valid before the alignment instant (0.4 s at 5 Hz: two) miss it.
+    assert h["gnss"]["dropped"] <= 2 and h["gnss"]["accepted"] >= 25
+    assert h["gnss_velocity"]["accepted"] >= 20
+    assert h["history_nodes"] <= 0.5 * (filter_rate or delivered) + 30
+    assert summary["position_rmse_m"] < 0.03
+
+
+def test_down_sampled_filter_matches_the_full_rate_one(run):
+    """IMU down-sampling to 100 Hz filter nodes: the same estimate as a node per 400 Hz
+    sample to within 2 mm, 0.02 deg and 5 mm/s along the whole run (the increments are
+    integrated at the sample rate; only the covariance and the biases are stepped at
+    100 Hz), and as accurate against the truth."""
+    full, down = _started(run), _started(run, config=replace(CONFIG, filter_rate_hz=100.0))
+    t0 = full.state().t
+    diffs = []
+    for _, s in run.events:
+        if s.t <= t0:
+            continue
+        full.add(s)
+        down.add(s)
+        if isinstance(s, ImuSample) and round(s.t * 400) % 40 == 0:
+            a, b = full.state_at(s.t), down.state_at(s.t)
+            dq = abs(float(np.dot(a.q, b.q)))
+            diffs.append((np.linalg.norm(a.p - b.p), 2 * np.degrees(np.arccos(min(dq, 1.0))),
+                          np.linalg.norm(a.v - b.v)))
+    d = np.max(diffs, axis=0)
+    assert d[0] < 0.002 and d[1] < 0.02 and d[2] < 0.005, d
+    assert len(down._filter.nodes) < 0.4 * len(full._filter.nodes)
+    truth = {float(t): i for i, t in enumerate(run.t)}
+    i = truth[full.state().t]
+    for est in (full, down):
+        assert np.linalg.norm(est.state().p - run.p[i]) < 0.03
 
 
 def test_compensation_beats_ignoring_the_delay():

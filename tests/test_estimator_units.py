@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from estimator import quaternion as quat
-from estimator.ekf import (ErrorStateEKF, Innovation, Nominal, NoiseParams, chi2_quantile, inject,
-                           inverse_spd, predict_mean)
+from estimator.ekf import (DELTA_ZERO, ErrorStateEKF, Innovation, Nominal, NoiseParams, chi2_quantile, inject,
+                           integrate, inverse_spd, predict_mean)
 from estimator.fusion import attitude, gnss, mag, velocity
 from estimator.magcal import MagCalibration
 from estimator.measurements import AttitudeSample, FixQuality, GnssFix, MagSample
@@ -49,24 +49,32 @@ def _numeric_H(build, x, imu, dt, eps=1e-7) -> np.ndarray:
     return J
 
 
-def test_transition_matches_numerical_propagation():
+@pytest.mark.parametrize("samples", [1, 4])
+def test_transition_matches_numerical_propagation(samples):
+    """Φ against the derivative of the nominal step, over one IMU sample and over a
+    down-sampled interval of four."""
     rng = np.random.default_rng(1)
     core = ErrorStateEKF(NOISE)
     x = _state(rng)
-    u1 = tuple(np.array(IMU) + 0.3)
     dt = 0.0025
-    x1, R, a_w = predict_mean(x, IMU, u1, dt)
-    phi = core.transition(R, a_w, dt).copy()
+    d, u0 = DELTA_ZERO, IMU
+    for k in range(samples):
+        u1 = tuple(np.array(IMU) + 0.3 * (k + 1))
+        d, u0 = integrate(d, u0, u1, dt), u1
+    x1, R, a_w = predict_mean(x, d)
+    phi = core.transition(R, a_w, d[10])
     eps = 1e-6
     num = np.zeros((15, 15))
     for i in range(15):
-        d = np.zeros(15)
-        d[i] = eps
-        xp, _, _ = predict_mean(inject(x, d), IMU, u1, dt)
-        xm, _, _ = predict_mean(inject(x, -d), IMU, u1, dt)
+        e = np.zeros(15)
+        e[i] = eps
+        xp, _, _ = predict_mean(inject(x, e), d)
+        xm, _, _ = predict_mean(inject(x, -e), d)
         num[:, i] = (_error(xp, x1) - _error(xm, x1)) / (2 * eps)
-    # Φ is linearised about the mid-interval attitude: exact to O(ω dt) in the bias columns.
-    np.testing.assert_allclose(phi, num, atol=2e-6 * dt / 0.0025 + 1e-9)
+    # Φ is linearised about the mid-interval attitude and the mean force: exact to
+    # O(ω T) in the bias columns, O(jerk T) in the attitude ones.
+    T = d[10]
+    np.testing.assert_allclose(phi, num, atol=2e-6 * (T / 0.0025) ** 2 + 1e-9)
 
 
 def test_process_noise_scales_with_dt():
