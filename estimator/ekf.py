@@ -251,36 +251,28 @@ def predict_mean(x: State, d: Delta) -> tuple[State, list, tuple]:
     return x1, R, (dvwx * iT, dvwy * iT, dvwz * iT)
 
 
-def _transition_basis() -> np.ndarray:
-    """Φ as a bilinear map of ``[R, A, A R, 1]`` (28,; R row-major, A = [a_w]x) and the
-    powers ``[1, dt, dt²/2, dt³/6]``.
+def _transition_index() -> np.ndarray:
+    """Flat indices in Φ (15, 15) of its entries that vary (all but the identity).
 
     The exact exponential of the constant-coefficient error dynamics over dt (F is
-    nilpotent of order 4) is ``I`` plus::
+    nilpotent of order 4) is ``I`` plus, with A = [a_w]x::
 
-        Φ_pv = I dt      Φ_pθ = -A dt²/2   Φ_pbg = A R dt³/6   Φ_pba = -R dt²/2
-        Φ_θbg = -R dt
-        Φ_vθ = -A dt     Φ_vbg = A R dt²/2  Φ_vba = -R dt
-
-    Returns the (4 · 225, 28) matrix whose block ``k`` holds the signed coefficients of
-    ``dt^k / k!``: Φ is then two small products and needs no per-dt cache.
+        Φ_pθ = -A dt²/2   Φ_pbg = A R dt³/6   Φ_pba = -R dt²/2   Φ_θbg = -R dt
+        Φ_vθ = -A dt      Φ_vbg = A R dt²/2   Φ_vba = -R dt      Φ_pv = I dt
     """
-    blocks = [  # (row block, col block, source 0=R 1=A 2=AR, sign, dt power)
-        (0, 1, 1, -1.0, 2), (0, 3, 2, 1.0, 3), (0, 4, 0, -1.0, 2),
-        (1, 3, 0, -1.0, 1),
-        (2, 1, 1, -1.0, 1), (2, 3, 2, 1.0, 2), (2, 4, 0, -1.0, 1),
-    ]
-    B = np.zeros((4, N_ERR * N_ERR, 28))
+    blocks = [(0, 1), (0, 3), (0, 4), (1, 3), (2, 1), (2, 3), (2, 4)]  # (row block, col block) in that order
     i, j = np.meshgrid(np.arange(3), np.arange(3), indexing="ij")
-    for rb, cb, s, sign, power in blocks:
-        B[power, ((3 * rb + i) * N_ERR + 3 * cb + j).ravel(), (9 * s + 3 * i + j).ravel()] = sign
-    d = np.arange(3)
-    B[1, d * N_ERR + 6 + d, 27] = 1.0  # Φ_pv = I dt
-    B[0, np.arange(N_ERR) * (N_ERR + 1), 27] = 1.0  # the identity
-    return B.reshape(4 * N_ERR * N_ERR, 28)
+    index = [((3 * rb + i) * N_ERR + 3 * cb + j).ravel() for rb, cb in blocks]
+    index.append(np.arange(3) * N_ERR + 6 + np.arange(3))
+    return np.concatenate(index)
 
 
-_PHI_BASIS = _transition_basis()
+_PHI_INDEX = _transition_index()
+_PHI_SOURCE = np.concatenate([np.arange(9, 18), np.arange(18, 27), np.arange(9), np.arange(9), np.arange(9, 18),
+                              np.arange(18, 27), np.arange(9), [27, 27, 27]])
+"""For each entry of ``_PHI_INDEX``, its factor in ``[R, A, A R, 1]``."""
+_EYE = np.eye(N_ERR)
+DT_CACHE_SIZE = 32  # distinct step lengths whose Φ coefficients and Q are kept
 
 
 class ErrorStateEKF:
@@ -306,6 +298,7 @@ class ErrorStateEKF:
         Q[0, BG, BG] = n.gyro_bias_walk ** 2 * eye
         Q[0, BA, BA] = n.accel_bias_walk ** 2 * eye
         self._q_basis = Q.reshape(3, N_ERR * N_ERR)
+        self._dt_cache: dict[float, tuple[np.ndarray, np.ndarray]] = {}
 
     def process_noise(self, dt: float) -> np.ndarray:
         """Discrete process noise (15, 15) of one step.
@@ -315,29 +308,46 @@ class ErrorStateEKF:
         ``Q_pp = σ_a² dt³/3 I``; bias random walks ``σ² dt``. Terms of order σ_bg² dt² are
         dropped (1e-9 of the kept ones).
         """
-        return np.dot((dt, dt * dt, dt * dt * dt), self._q_basis).reshape(N_ERR, N_ERR)
+        return self._step(dt)[1]
 
-    @staticmethod
-    def transition(R: list, a_w: tuple, dt: float) -> np.ndarray:
+    def _step(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(coefficients of Φ's varying entries (66,), Q (15, 15))`` of one step length,
+        cached for the newest ``DT_CACHE_SIZE`` lengths (µs timestamps give a handful;
+        a ``state_at`` between samples a new one)."""
+        c = self._dt_cache.get(dt)
+        if c is None:
+            if len(self._dt_cache) >= DT_CACHE_SIZE:
+                del self._dt_cache[next(iter(self._dt_cache))]
+            h2, h3 = -0.5 * dt * dt, dt * dt * dt / 6.0
+            coef = np.repeat([h2, h3, h2, -dt, -dt, -h2, -dt, dt], [9, 9, 9, 9, 9, 9, 9, 3])
+            Q = np.dot((dt, dt * dt, dt * dt * dt), self._q_basis).reshape(N_ERR, N_ERR)
+            c = self._dt_cache[dt] = (coef, Q)
+        return c
+
+    def transition(self, R: list, a_w: tuple, dt: float) -> np.ndarray:
         """Error-state transition Φ (15, 15) about rotation ``R`` (flat row-major list) and
-        world force ``a_w``."""
+        world force ``a_w`` (see :func:`_transition_index`): its 66 varying entries, the
+        products of ``[R, A, A R]`` with powers of dt, written into an identity at once."""
         ax, ay, az = a_w
         # A R with A = [a]x, row by row: (a x column j of R) components.
-        src = np.dot(_PHI_BASIS, R + [
+        src = np.array(R + [
             0.0, -az, ay, az, 0.0, -ax, -ay, ax, 0.0,
             ay * R[6] - az * R[3], ay * R[7] - az * R[4], ay * R[8] - az * R[5],
             az * R[0] - ax * R[6], az * R[1] - ax * R[7], az * R[2] - ax * R[8],
             ax * R[3] - ay * R[0], ax * R[4] - ay * R[1], ax * R[5] - ay * R[2],
             1.0,
         ])
-        return np.dot((1.0, dt, 0.5 * dt * dt, dt * dt * dt / 6.0), src.reshape(4, -1)).reshape(N_ERR, N_ERR)
+        phi = _EYE.copy()
+        phi.put(_PHI_INDEX, src[_PHI_SOURCE] * self._step(dt)[0])
+        return phi
 
     def predict(self, x: State, P: np.ndarray, d: Delta) -> tuple[State, np.ndarray]:
         """One filter interval: nominal mean and ``P1 = Φ P Φᵀ + Q(T)`` (a new array)."""
         x1, R, a_w = predict_mean(x, d)
-        phi = self.transition(R, a_w, d[10])
+        T = d[10]
+        phi = self.transition(R, a_w, T)
         P1 = np.dot(np.dot(phi, P), phi.T)
-        P1 += self.process_noise(d[10])
+        P1 += self._step(T)[1]
         return x1, P1
 
     @staticmethod
@@ -411,9 +421,6 @@ def inverse_spd(S: np.ndarray) -> np.ndarray:
         return np.array([[A, B, C], [B, a * i - c * c, b * c - a * f], [C, b * c - a * f, a * e - b * b]]) / (
             a * A + b * B + c * C)
     return np.linalg.inv(S)
-
-
-_EYE = np.eye(N_ERR)
 
 
 def inject(x: State, dx: np.ndarray) -> State:

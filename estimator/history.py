@@ -1,12 +1,14 @@
 """Delay compensation: a time-bounded history of filter nodes, replayed lazily.
 
 IMU samples are integrated into filter nodes (:func:`~estimator.ekf.integrate`): one
-node per sample, or — with a filter period — one per period, EKF2's IMU down-sampling,
-plus one at the sample at or before every measurement's time of validity, so that no
-measurement is ever bridged over more than one IMU sample. Each node keeps the raw
-samples of its interval, so a node can be split there when a late measurement falls
-inside it. The grid of periodic nodes does not move when a node is split, so a filter fed
-late data ends up with exactly the nodes of one fed in validity order.
+node per sample, or — with a filter period — one at the first sample at or after every
+multiple of the period (EKF2's IMU down-sampling), plus one at the sample at or before
+every measurement's time of validity, so that no measurement is ever bridged over more
+than one IMU sample. Each node keeps the raw samples of its interval, so a node can be
+split there when a late measurement falls inside it. The periodic nodes depend on the
+sample times alone, so a filter fed late data ends up with exactly the nodes of one fed
+in validity order; on the clock's multiples of the period, they coincide with the nodes
+of sensors sampled at divisors of the filter rate.
 
 A measurement is fused at its node from the node's prior, in validity order with the
 node's other measurements, and everything after the node is marked stale; the stale
@@ -25,6 +27,7 @@ measurement older than the oldest node is dropped and counted.
 from __future__ import annotations
 
 import bisect
+import math
 from dataclasses import dataclass
 from typing import Callable
 
@@ -96,7 +99,6 @@ class DelayCompensatedFilter:
         self._pending: Samples = []  # samples after the newest node
         self._pending_delta: Delta = DELTA_ZERO
         self._last = (0.0, ())  # the newest sample (t, imu)
-        self._t_grid = 0.0  # time of the newest periodic node
         self._fresh = 0  # nodes[:_fresh] hold current priors and posteriors
         self._latest: tuple | None = None  # cached state at the newest sample
         self._seq = 0
@@ -120,7 +122,6 @@ class DelayCompensatedFilter:
         self.nodes, self._times = [node], [t]
         self._pending, self._pending_delta = [], DELTA_ZERO
         self._last = (t, imu)
-        self._t_grid = t
         self._fresh = 1
         self._latest = None
 
@@ -136,10 +137,9 @@ class DelayCompensatedFilter:
         self._pending_delta = integrate(self._pending_delta, u_prev, imu, dt)
         self._last = (t, imu)
         self._latest = None
-        # Close the period at the sample nearest its end (the first past it, unless the one
-        # before was nearer): a fixed rule on the sample times, so replays see the same grid.
-        if t - self._t_grid >= self.period - 0.5 * dt:
-            self._t_grid = t
+        p = self.period
+        # 1 ns of slack: a sample stamped on a multiple of the period closes it despite rounding.
+        if p == 0.0 or math.floor(t / p + 1e-9 / p) > math.floor(t_prev / p + 1e-9 / p):
             self._close(len(self._pending))
         return True
 
