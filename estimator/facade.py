@@ -50,7 +50,7 @@ class EstimatorConfig:
     mag_latency_s: float = field(default=0.0, metadata={"range": (0.0, 2.0)})
     attitude_latency_s: float = field(default=0.0, metadata={"range": (0.0, 2.0)})
     history_margin_s: float = field(default=0.1, metadata={"range": (0.0, 2.0)})
-    filter_rate_hz: float = field(default=0.0, metadata={"range": (0.0, 10000.0)})
+    filter_rate_hz: float = field(default=100.0, metadata={"range": (0.0, 10000.0)})
     lever_arm_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     mag_declination_rad: float = field(default=0.0, metadata={"range": (-math.pi, math.pi)})
     mag_calibration: MagCalibration = field(default_factory=MagCalibration)

@@ -86,9 +86,13 @@ def test_replay_is_lazy_and_runs_once_per_query(run):
     late_mag = next(s for s in events[1500:] if type(s).__name__ == "MagSample")
     assert est.add_gnss(fix) in ("accepted", "rejected")
     est.add(replace(late_mag, t=now - 0.1))
-    assert f.replayed_steps - steps < 0.25 * 400  # only up to the magnetometer's node
+    times = [n.t for n in f.nodes]
+    at_fix, at_mag = (int(np.searchsorted(times, t, side="right")) - 1 for t in (fix.t, now - 0.1))
+    # Only up to the magnetometer's node (and the fix's own node when the fix split an
+    # interval between two periodic nodes: a new node, propagated once).
+    assert f.replayed_steps - steps - (at_mag - at_fix) in (0, 1) and at_mag - at_fix > 10
     est.state_at(now)
-    assert 0.25 * 400 < f.replayed_steps - steps < 0.35 * 400  # then once to now
+    assert f.replayed_steps - steps - (len(times) - 1 - at_fix) in (0, 1)  # then once to now: each node once
     steps = f.replayed_steps
     est.state_at(now)
     assert f.replayed_steps == steps
@@ -145,7 +149,7 @@ def test_down_sampled_filter_matches_the_full_rate_one(run):
     sample to within 2 mm, 0.02 deg and 5 mm/s along the whole run (the increments are
     integrated at the sample rate; only the covariance and the biases are stepped at
     100 Hz), and as accurate against the truth."""
-    full, down = _started(run), _started(run, config=replace(CONFIG, filter_rate_hz=100.0))
+    full, down = _started(run, config=replace(CONFIG, filter_rate_hz=0.0)), _started(run, config=replace(CONFIG, filter_rate_hz=100.0))
     t0 = full.state().t
     diffs = []
     for _, s in run.events:

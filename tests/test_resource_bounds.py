@@ -12,8 +12,8 @@ What grows per tick or per message, and what bounds it (one check each below):
 | ``Service.events`` | the flight state machine: each phase is entered at most once |
 | ``LatencyStats`` reservoirs | fixed size |
 | ``Pilot.counters`` | fixed keys |
-| estimator history | ``history_capacity`` nodes, their measurements with them |
-| ``ErrorStateEKF`` per-dt caches | 257 entries (cleared beyond that) |
+| estimator history | ``history_horizon_s`` of nodes (at most ``history_capacity``), their measurements with them |
+| ``ErrorStateEKF`` per-dt cache | ``DT_CACHE_SIZE`` entries (the oldest dropped) |
 | ``Aligner`` IMU window | ``window_s`` |
 | ``Aligner`` magnetometer samples | **not bounded** while at rest without a fix (xfail below) |
 | ``FcDecoder`` buffer | one frame (≤ 280 bytes) |
@@ -56,6 +56,7 @@ from companion.recording import EventRecord, read_recording
 from companion.service import LatencyStats, Service, load_service_settings
 from estimator import Estimator, EstimatorConfig, FixQuality, GnssFix, ImuSample, MagSample, NavState
 from estimator import ekf as ekf_module
+from estimator.ekf import DT_CACHE_SIZE
 from links import (
     Chunk, FcClock, FcDecoder, FcLinkConfig, GnssDecoder, GnssDecoderConfig, NmeaFramer, SerialConfig, SerialLink,
     SessionConfig, SigningVerifier, Telemetry, TelemetryConfig, advance_signing, enable_signing, encode_gnss_epoch,
@@ -176,7 +177,7 @@ def test_flight_events_are_bounded_by_the_state_machine():
 
 def test_estimator_history_and_ekf_caches_are_bounded():
     """Jittery timestamps (as mapped FC times are) and a state_at at every tick at an odd
-    time: the history stays at its capacity, the per-dt caches at 257 entries."""
+    time: the history stays within its time span, the per-dt cache at its bound."""
     est = Estimator(EstimatorConfig(gnss_latency_s=0.2))
     state, imu = _rest_state(0.0)
     est.initialize(state, imu)
@@ -191,9 +192,9 @@ def test_estimator_history_and_ekf_caches_are_bounded():
         if k % 4 == 0:
             est.state_at(t + rng.uniform(0.0, 0.002))
         assert len(f.nodes) == len(f._times) <= est.config.history_capacity
-    assert len(f.nodes) == est.config.history_capacity
-    assert sum(len(n.records) for n in f.nodes) <= est.config.history_capacity
-    assert len(f.core._basis_cache) <= 257 and len(f.core._q_cache) <= 257
+        assert len(f.nodes) < 3 or f._times[-1] - f._times[1] < est.config.history_horizon_s
+    assert sum(len(n.records) for n in f.nodes) <= len(f.nodes)
+    assert len(f.core._dt_cache) <= DT_CACHE_SIZE
     gnss = est.health()["gnss"]  # the first fixes are older than the history and dropped
     assert gnss["accepted"] + gnss["rejected"] + gnss["dropped"] == 100 and gnss["accepted"] >= 95
 
@@ -465,13 +466,13 @@ def test_decoder_and_estimator_flood_is_flat_in_memory_and_cost():
     health = est.health()
     assert health["imu_samples"] == len(frames) and fixes >= seconds * GNSS_FLOOD_HZ - 1
     assert health["gnss"]["accepted"] >= fixes - 5
-    assert health["history_nodes"] == est.config.history_capacity
+    span = est._filter._times[-1] - est._filter._times[1]
+    assert health["history_nodes"] <= est.config.history_capacity and span < est.config.history_horizon_s
     # Flat: what the first second set up (the history, decoder state) is all there is. The
-    # EKF's per-dt caches are left out: every state_at between IMU samples is a new dt, so
-    # they fill to their bound (257 entries, ~13 MB) and are cleared, a sawtooth checked
-    # for its bound instead.
+    # EKF's per-dt cache is left out: every state_at between IMU samples is a new dt, so
+    # it fills to its bound, checked instead.
     core = est._filter.core
-    assert len(core._basis_cache) <= 257 and len(core._q_cache) <= 257
+    assert len(core._dt_cache) <= DT_CACHE_SIZE
     ekf = tracemalloc.Filter(False, ekf_module.__file__)
     grown = sum(d.size_diff for d in last.filter_traces([ekf]).compare_to(first.filter_traces([ekf]), "filename"))
     assert grown < 256 * 1024, grown
