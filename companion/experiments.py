@@ -328,7 +328,7 @@ def run_bench(seconds: float = 20.0) -> dict:
     from offboard import mpc_benchmark
 
     out: dict = {}
-    out.update(ekf_benchmark(seconds=seconds, delay=0.4))
+    out.update(ekf_benchmark(seconds=seconds, delay=0.4, config=load_settings().estimator))
     out["lockstep_realtime_factor"] = lockstep_speed(seconds=min(seconds, 10.0))
     t0 = time.perf_counter()
     out.update(mpc_benchmark(make_trajectory("race", 3)))

@@ -36,7 +36,11 @@ class EstimatorConfig:
 
     ``preset`` names the noise set (:mod:`estimator.presets`); ``noise`` overrides it
     entirely when given. ``*_latency_s``: how late each sensor's data arrive after their
-    time of validity, at most (sizes the history). ``lever_arm_m``: GNSS antenna in body FLU.
+    time of validity, at most (the history spans the largest plus ``history_margin_s``).
+    ``filter_rate_hz``: filter nodes per second, the IMU samples between them integrated
+    into one prediction (0: a node per sample). ``imu_rate_hz``: the rate asked of the FC;
+    the history holds at most 4x that many nodes per second (a bound against floods; an
+    FC may deliver another rate than asked). ``lever_arm_m``: GNSS antenna in body FLU.
     ``mag_declination_rad``: magnetic declination, east positive. ``attitude_interval_s``:
     FC attitude samples closer than this to the last fused one are skipped — the FC's errors
     are correlated over its own filter's time constant, so fusing all of them would count
