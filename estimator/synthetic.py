@@ -241,7 +241,10 @@ def benchmark(seconds: float = 20.0, delay: float = 0.4, config=None, query_rate
     Returns ``ekf_realtime_factor`` (simulated s per wall s, everything included),
     ``ekf_us_per_imu`` (one IMU sample), ``ekf_us_per_delayed_update`` (one delayed fix with
     velocity: its fusion plus the replay it causes — which the next ``state_at`` runs — less
-    that query's median cost without a replay) and ``ekf_us_per_query`` (that median).
+    that query's median cost without a replay) and ``ekf_us_per_query`` (that median);
+    and, independent of the machine's load, ``ekf_delayed_fixes``, ``ekf_velocity_updates``
+    (fixes whose velocity was fused; below 1 m/s it is not) and ``ekf_replayed_nodes_per_fix``
+    (per fix inside the history: those valid before the alignment are dropped).
     """
     import dataclasses
 
@@ -286,10 +289,14 @@ def benchmark(seconds: float = 20.0, delay: float = 0.4, config=None, query_rate
             after_fix = True
     wall = clock() - wall0
     query = float(np.median(query_cost)) if query_cost else 0.0
+    health = est.health()
     return {
         "ekf_realtime_factor": (run.t[-1] - t_start) / wall,
         "ekf_us_per_imu": imu_cost / max(imu_count, 1) * 1e6,
         "ekf_us_per_delayed_update": (float(np.mean(fix_cost)) - query) * 1e6 if fix_cost else float("nan"),
         "ekf_us_per_query": query * 1e6,
         "ekf_filter_rate_hz": config.filter_rate_hz,
+        "ekf_delayed_fixes": len(fix_cost),
+        "ekf_velocity_updates": health["gnss_velocity"]["accepted"],
+        "ekf_replayed_nodes_per_fix": health["replayed_steps"] / max(len(fix_cost) - health["gnss"]["dropped"], 1),
     }
