@@ -145,9 +145,12 @@ class DelayCompensatedFilter:
 
     def fuse(self, kind: str, t: float, build: Builder) -> str:
         """Fuse a measurement valid at ``t``; returns ``"accepted"``, ``"rejected"``,
-        ``"recovered"``, ``"invalid"`` (the model refused it) or ``"dropped"`` (older
-        than the history)."""
+        ``"recovered"``, ``"invalid"`` (the model refused it, or ``t`` is not finite) or
+        ``"dropped"`` (older than the history)."""
         gate = self.gates[kind]
+        if not math.isfinite(t):
+            gate.invalid += 1
+            return "invalid"
         if not self.nodes or t < self._times[0]:
             gate.dropped += 1
             return "dropped"

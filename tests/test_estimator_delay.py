@@ -124,6 +124,8 @@ def test_history_is_bounded_by_time_and_old_data_dropped(run):
     assert est.health()["gnss"]["dropped"] == before + 1
     assert est.state_at(now - 0.6) is None
     assert est.state_at(now - 0.45) is not None
+    assert est.add_gnss(replace(old, t=float("nan"))) == "invalid"  # counted, the state untouched
+    assert est.health()["gnss"]["invalid"] == h["gnss"]["invalid"] + 1 and np.all(np.isfinite(est.state().p))
 
 
 @pytest.mark.parametrize("delivered", [1000.0, 248.0])
