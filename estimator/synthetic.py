@@ -238,7 +238,9 @@ def benchmark(seconds: float = 20.0, delay: float = 0.4, config=None, query_rate
     loop makes. ``config``: the estimator's (its latencies replaced), default
     ``EstimatorConfig()``.
 
-    Returns ``ekf_realtime_factor`` (simulated s per wall s, everything included),
+    Returns ``ekf_realtime_factor`` (simulated s per wall s, everything included;
+    ``ekf_cpu_realtime_factor`` per s of the thread's CPU time, less inflated on a loaded
+    machine),
     ``ekf_us_per_imu`` (one IMU sample), ``ekf_us_per_delayed_update`` (one delayed fix with
     velocity: its fusion plus the replay it causes — which the next ``state_at`` runs — less
     that query's median cost without a replay) and ``ekf_us_per_query`` (that median);
@@ -267,7 +269,7 @@ def benchmark(seconds: float = 20.0, delay: float = 0.4, config=None, query_rate
     query_cost: list[float] = []  # queries without a fix before them
     after_fix = False
     next_query = t_start
-    wall0 = clock()
+    wall0, cpu0 = clock(), time.thread_time()
     for s in samples[j:]:
         c0 = clock()
         est.add(s)
@@ -287,11 +289,12 @@ def benchmark(seconds: float = 20.0, delay: float = 0.4, config=None, query_rate
         elif isinstance(s, GnssFix):
             fix_cost.append(c1 - c0)
             after_fix = True
-    wall = clock() - wall0
+    wall, cpu = clock() - wall0, time.thread_time() - cpu0
     query = float(np.median(query_cost)) if query_cost else 0.0
     health = est.health()
     return {
         "ekf_realtime_factor": (run.t[-1] - t_start) / wall,
+        "ekf_cpu_realtime_factor": (run.t[-1] - t_start) / cpu,
         "ekf_us_per_imu": imu_cost / max(imu_count, 1) * 1e6,
         "ekf_us_per_delayed_update": (float(np.mean(fix_cost)) - query) * 1e6 if fix_cost else float("nan"),
         "ekf_us_per_query": query * 1e6,
