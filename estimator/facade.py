@@ -36,7 +36,11 @@ class EstimatorConfig:
 
     ``preset`` names the noise set (:mod:`estimator.presets`); ``noise`` overrides it
     entirely when given. ``*_latency_s``: how late each sensor's data arrive after their
-    time of validity, at most (sizes the history). ``lever_arm_m``: GNSS antenna in body FLU.
+    time of validity, at most (the history spans the largest plus ``history_margin_s``).
+    ``filter_rate_hz``: filter nodes per second, the IMU samples between them integrated
+    into one prediction (0: a node per sample). ``imu_rate_hz``: the rate asked of the FC;
+    the history holds at most 4x that many nodes per second (a bound against floods; an
+    FC may deliver another rate than asked). ``lever_arm_m``: GNSS antenna in body FLU.
     ``mag_declination_rad``: magnetic declination, east positive. ``attitude_interval_s``:
     FC attitude samples closer than this to the last fused one are skipped — the FC's errors
     are correlated over its own filter's time constant, so fusing all of them would count
@@ -50,6 +54,7 @@ class EstimatorConfig:
     mag_latency_s: float = field(default=0.0, metadata={"range": (0.0, 2.0)})
     attitude_latency_s: float = field(default=0.0, metadata={"range": (0.0, 2.0)})
     history_margin_s: float = field(default=0.1, metadata={"range": (0.0, 2.0)})
+    filter_rate_hz: float = field(default=100.0, metadata={"range": (0.0, 10000.0)})
     lever_arm_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     mag_declination_rad: float = field(default=0.0, metadata={"range": (-math.pi, math.pi)})
     mag_calibration: MagCalibration = field(default_factory=MagCalibration)
@@ -69,10 +74,16 @@ class EstimatorConfig:
         return self.noise if self.noise is not None else preset(self.preset)
 
     @property
+    def history_horizon_s(self) -> float:
+        """Time the history spans: the largest latency plus margin."""
+        return max(self.gnss_latency_s, self.mag_latency_s, self.attitude_latency_s) + self.history_margin_s
+
+    @property
     def history_capacity(self) -> int:
-        """Nodes kept: the largest latency plus margin at the IMU rate, plus one."""
-        horizon = max(self.gnss_latency_s, self.mag_latency_s, self.attitude_latency_s) + self.history_margin_s
-        return max(2, math.ceil(horizon * self.imu_rate_hz) + 1)
+        """Most nodes kept, a bound against floods only: the horizon at 4x the IMU rate (or
+        filter rate) asked for — FCs deliver other rates than asked (1000 Hz for 400),
+        and the history is bounded by time, not by this."""
+        return max(2, math.ceil(self.history_horizon_s * 4.0 * max(self.imu_rate_hz, self.filter_rate_hz)) + 1)
 
 
 class Estimator:
@@ -86,7 +97,9 @@ class Estimator:
         self._lever = np.asarray(config.lever_arm_m, dtype=float)
         gates = {k: InnovationGate(config.gate_probability, config.recovery_rejections, config.recovery_time_s)
                  for k in KINDS}
-        self._filter = DelayCompensatedFilter(ErrorStateEKF(noise), config.history_capacity, gates)
+        period = 1.0 / config.filter_rate_hz if config.filter_rate_hz > 0.0 else 0.0
+        self._filter = DelayCompensatedFilter(ErrorStateEKF(noise), config.history_horizon_s, config.history_capacity,
+                                              gates, period)
         self._aligner = Aligner(config.alignment, noise, self._lever, config.mag_calibration,
                                 config.mag_declination_rad, require_mag=config.use_mag)
         self._mag_tolerance = config.mag_norm_tolerance if config.mag_calibration.fitted else None
@@ -187,8 +200,7 @@ class Estimator:
         with self._lock:
             if not self._filter.started:
                 return None
-            node = self._filter.newest
-            return _nav_state(node.t, node.x, node.P, node.imu)
+            return _nav_state(*self._filter.latest())
 
     def state_at(self, t: float) -> NavState | None:
         """The estimate at time ``t``: from the history (propagated from the node before
