@@ -46,6 +46,10 @@ class AlignmentConfig:
     sigma_velocity: float = field(default=0.1, metadata={"range": (1e-4, 100.0)})
     sigma_gyro_bias: float = field(default=math.radians(0.5), metadata={"range": (1e-6, 1.0)})
     sigma_accel_bias: float = field(default=0.2, metadata={"range": (1e-5, 10.0)})
+    # GNSS says "moving" above this speed or 4 σ of its own speed estimate, whichever is
+    # larger; rest is then refused however quiet the IMU looks (a noisy IMU's wide rest
+    # limits otherwise passed at 3 m/s and started with v = 0).
+    moving_speed_mps: float = field(default=0.3, metadata={"range": (0.01, 100.0)})
 
 
 def up_to_world(up_body: np.ndarray) -> np.ndarray:
@@ -78,6 +82,9 @@ class Aligner:
         self._fix: GnssFix | None = None
         self._mag: list[tuple[float, np.ndarray]] = []
         self._at_rest = False
+        self._recent: list[GnssFix] = []
+        self.gnss_speed = float("nan")
+        self.gnss_moving = False
 
     def add_imu(self, t: float, gyro: np.ndarray, accel: np.ndarray) -> None:
         self._t.append(t)
@@ -110,14 +117,44 @@ class Aligner:
                     and abs(np.linalg.norm(mean[3:]) - GRAVITY) <= c.rest_accel_m_s2)
 
     def add_fix(self, fix: GnssFix) -> None:
-        if gnss.sigma(fix, self.noise) is not None:
-            self._fix = fix
+        s = gnss.sigma(fix, self.noise)
+        if s is None:
+            return
+        self._fix = fix
+        # Speed over the longest baseline within a second (2 cm fixes 0.2 s apart alone
+        # would be ±0.2 m/s of noise).
+        self._recent = [f for f in self._recent if 0.0 < fix.t - f.t <= 1.0]
+        prev = self._recent[0] if self._recent else None
+        self._recent.append(fix)
+        speed, sigma = math.nan, math.inf
+        if fix.velocity is not None and np.all(np.isfinite(fix.velocity)):
+            speed, sigma = float(np.hypot(*fix.velocity)), max(fix.velocity_sigma or 0.0, self.noise.gnss_velocity_sigma)
+        elif prev is not None:
+            dt = fix.t - prev.t
+            speed = float(np.linalg.norm(np.asarray(fix.position[:2]) - np.asarray(prev.position[:2]))) / dt
+            sigma = float(np.hypot(s[0], s[1])) * math.sqrt(2.0) / dt
+        if math.isfinite(speed):
+            self.gnss_speed = speed
+            self.gnss_moving = speed > max(self.config.moving_speed_mps, 4.0 * sigma)
 
     def add_mag(self, t: float, field_raw: np.ndarray) -> None:
         self._mag.append((t, self.calibration.apply(field_raw)))
 
     def ready(self) -> bool:
-        return self._at_rest and self._fix is not None and (bool(self._mag) or not self.require_mag)
+        return (self._at_rest and self._fix is not None and not self.gnss_moving
+                and (bool(self._mag) or not self.require_mag))
+
+    def waiting_for(self) -> str:
+        """What rest alignment still needs, in words."""
+        if self._fix is None:
+            return "a valid GNSS fix"
+        if self.gnss_moving:
+            return f"rest refused: GNSS says moving at {self.gnss_speed:.2f} m/s"
+        if not self._at_rest:
+            return "the IMU to be still for the rest window"
+        if self.require_mag and not self._mag:
+            return "a magnetometer sample at rest"
+        return "nothing"
 
     def solve(self) -> tuple[float, State, np.ndarray]:
         """``(t, x, P)`` at the newest IMU sample; call only when :meth:`ready`."""

@@ -26,15 +26,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .measurements import ErrorBlock
+
 GRAVITY = 9.80665
 """Standard gravity (m/s²); world gravity vector is ``(0, 0, -GRAVITY)`` in ENU."""
 
-N_ERR = 15
-P_ = slice(0, 3)
-TH = slice(3, 6)
-V = slice(6, 9)
-BG = slice(9, 12)
-BA = slice(12, 15)
+N_ERR = ErrorBlock.SIZE
+P_, TH, V, BG, BA = (ErrorBlock.POSITION, ErrorBlock.ATTITUDE, ErrorBlock.VELOCITY, ErrorBlock.GYRO_BIAS,
+                     ErrorBlock.ACCEL_BIAS)
 YAW = 5
 """Index of δθ_z, the heading component of the world-frame attitude error."""
 TILT = (3, 4)
@@ -75,12 +74,15 @@ class NoiseParams:
 @dataclass(slots=True)
 class Innovation:
     """A linearised measurement: ``residual`` (m,), ``H`` (m, 15) w.r.t. the error state,
-    ``R`` (m, m), and ``frozen`` error indices the update is not allowed to correct."""
+    ``R`` (m, m), and ``frozen`` error indices the update is not allowed to correct.
+    :meth:`ErrorStateEKF.correct` fills in ``S`` (m, m) and ``nis`` (the aid-source status)."""
 
     residual: np.ndarray
     H: np.ndarray
     R: np.ndarray
     frozen: tuple[int, ...] = ()
+    S: np.ndarray | None = None
+    nis: float = float("nan")
 
 
 class Nominal:
@@ -243,10 +245,18 @@ class ErrorStateEKF:
 
     def __init__(self, noise: NoiseParams):
         self.noise = noise
+        # Multiplier on the discrete process noise, set by online adaptation
+        # (estimator.adaptation); 1 is the configured noise.
+        self.q_scale = 1.0
         self._phi = np.eye(N_ERR)
         self._phi_flat = self._phi.reshape(-1)  # a view: writing it writes Φ
         self._basis_cache: dict[float, np.ndarray] = {}
         self._q_cache: dict[float, np.ndarray] = {}
+
+    def set_noise(self, noise: NoiseParams) -> None:
+        """Replace the noise parameters (online adaptation); the cached Q goes with them."""
+        self.noise = noise
+        self._q_cache.clear()
 
     def process_noise(self, dt: float) -> np.ndarray:
         """Discrete process noise (15, 15) of one step.
@@ -305,7 +315,8 @@ class ErrorStateEKF:
         phi = self.transition(R, a_w, dt)
         P1 = phi @ P @ phi.T
         Q = self._q_cache.get(dt)
-        P1 += Q if Q is not None else self.process_noise(dt)
+        Q = Q if Q is not None else self.process_noise(dt)
+        P1 += Q if self.q_scale == 1.0 else self.q_scale * Q
         return x1, P1
 
     @staticmethod
@@ -313,9 +324,11 @@ class ErrorStateEKF:
         """Normalised innovation squared ``rᵀ S⁻¹ r`` with ``S = H P Hᵀ + R``; also
         returns ``P Hᵀ`` (15, m) and ``S⁻¹`` for the update."""
         PHt = P @ inn.H.T
-        S_inv = inverse_spd(inn.H @ PHt + inn.R)
+        inn.S = inn.H @ PHt + inn.R
+        S_inv = inverse_spd(inn.S)
         r = inn.residual
-        return float(r @ S_inv @ r), PHt, S_inv
+        inn.nis = float(r @ S_inv @ r)
+        return inn.nis, PHt, S_inv
 
     def correct(self, x: State, P: np.ndarray, inn: Innovation, gate: float | None = None,
                 recover: bool = False) -> tuple[State, np.ndarray, bool, float]:

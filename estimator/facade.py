@@ -6,12 +6,19 @@ lock serialises everything (a fusion with re-propagation takes a few ms at most)
 alignment the samples feed the :class:`~estimator.alignment.Aligner` and ``state()`` is
 None.
 
+Alignment needs no call: at rest (:mod:`.alignment`) or in motion from GNSS and the IMU
+(:mod:`.initialization`), whichever is ready first; rest is refused while GNSS says the
+vehicle moves. ``health()["alignment"]`` (and the log, on every change) say what it waits
+for. A fix valid after the newest IMU sample is held until the IMU stream reaches it.
+
 Latencies in the config do not shift timestamps (links already stamp the time of validity,
 DESIGN.md "Time"); they size the history so that the latest-arriving sensor still lands in
 it.
 """
 from __future__ import annotations
 
+import dataclasses
+import logging
 import math
 import threading
 from dataclasses import dataclass, field
@@ -19,15 +26,28 @@ from functools import partial
 
 import numpy as np
 
+from .adaptation import AdaptationConfig, ImuNoiseMonitor, NoiseAdapter
 from .alignment import AlignmentConfig, Aligner
-from .ekf import ErrorStateEKF, InnovationGate, Nominal, NoiseParams, State
+from .ekf import N_ERR, ErrorStateEKF, Innovation, InnovationGate, Nominal, NoiseParams, State
 from .fusion import attitude, gnss, mag, velocity
 from .history import DelayCompensatedFilter
+from .initialization import MotionAligner, MotionAlignmentConfig
 from .magcal import MagCalibration
 from .measurements import AttitudeSample, GnssFix, ImuSample, MagSample, NavState
 from .presets import PRESETS, preset
 
+log = logging.getLogger("estimator")
+
 KINDS = ("gnss", "gnss_velocity", "mag", "attitude")
+AID_SOURCES = {"gnss": "gnss_pos", "gnss_velocity": "gnss_vel", "mag": "mag_heading", "attitude": "fc_tilt"}
+"""Measurement kind -> its name in ``health()["aid_sources"]`` (after PX4 EKF2's)."""
+
+DEFAULT_DECLINATION_RAD = math.radians(2.5)
+"""The one default magnetic declination (the simulated site's, as in config/estimator.toml):
+set ``mag_declination_rad`` for a real site."""
+
+MAX_HELD_FIXES = 16
+"""Fixes ahead of the IMU stream kept at most (a stalled IMU must not grow memory)."""
 
 
 @dataclass(frozen=True)
@@ -51,7 +71,7 @@ class EstimatorConfig:
     attitude_latency_s: float = field(default=0.0, metadata={"range": (0.0, 2.0)})
     history_margin_s: float = field(default=0.1, metadata={"range": (0.0, 2.0)})
     lever_arm_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    mag_declination_rad: float = field(default=0.0, metadata={"range": (-math.pi, math.pi)})
+    mag_declination_rad: float = field(default=DEFAULT_DECLINATION_RAD, metadata={"range": (-math.pi, math.pi)})
     mag_calibration: MagCalibration = field(default_factory=MagCalibration)
     mag_norm_tolerance: float = field(default=0.25, metadata={"range": (0.01, 10.0)})
     use_mag: bool = True
@@ -63,6 +83,8 @@ class EstimatorConfig:
     recovery_rejections: int = field(default=10, metadata={"range": (1, 10000)})
     recovery_time_s: float = field(default=2.0, metadata={"range": (0.01, 600.0)})
     alignment: AlignmentConfig = field(default_factory=AlignmentConfig)
+    motion_alignment: MotionAlignmentConfig = field(default_factory=MotionAlignmentConfig)
+    adaptation: AdaptationConfig = field(default_factory=AdaptationConfig)
 
     @property
     def noise_params(self) -> NoiseParams:
@@ -89,9 +111,18 @@ class Estimator:
         self._filter = DelayCompensatedFilter(ErrorStateEKF(noise), config.history_capacity, gates)
         self._aligner = Aligner(config.alignment, noise, self._lever, config.mag_calibration,
                                 config.mag_declination_rad, require_mag=config.use_mag)
+        max_latency = max(config.gnss_latency_s, config.mag_latency_s, config.attitude_latency_s)
+        self._motion = MotionAligner(config.motion_alignment, noise, self._lever, config.mag_calibration,
+                                     config.mag_declination_rad, config.use_mag, max_latency)
+        self._adapter = NoiseAdapter(config.adaptation)
+        self._imu_monitor = ImuNoiseMonitor(config.adaptation.imu_noise_time_constant_s)
         self._mag_tolerance = config.mag_norm_tolerance if config.mag_calibration.fitted else None
         self._imu_count = self._imu_rejected = self._attitude_skipped = 0
         self._last_attitude_t = -math.inf
+        self._held: list[GnssFix] = []
+        self._held_dropped = 0
+        self._aid = {name: _aid_status() for name in AID_SOURCES.values()}
+        self._alignment = {"mode": None, "t": None, "waiting_for": "IMU samples and a GNSS fix"}
 
     # --- inputs -------------------------------------------------------------------------
 
@@ -116,14 +147,64 @@ class Estimator:
         with self._lock:
             self._imu_count += 1
             f = self._filter
+            t = float(sample.t)
+            if self.config.adaptation.measure_imu_noise:
+                self._imu_monitor.add(t, imu)
+                if self._imu_count % 16 == 0:
+                    self._update_imu_noise()
             if f.started:
-                if not f.add_imu(float(sample.t), imu):
+                if not f.add_imu(t, imu):
                     self._imu_rejected += 1
+                while self._held and self._held[0].t <= f.newest.t:
+                    self._fuse_gnss(self._held.pop(0))
                 return
-            self._aligner.add_imu(float(sample.t), np.array(imu[:3]), np.array(imu[3:]))
+            gyro, accel = np.array(imu[:3]), np.array(imu[3:])
+            self._aligner.add_imu(t, gyro, accel)
+            self._motion.add_imu(t, gyro, accel)
             if self._aligner.ready():
                 t, x, P = self._aligner.solve()
                 f.start(t, imu, x, P)
+                self._on_aligned("rest", t, "the IMU still for the rest window, GNSS not moving")
+            else:
+                self._try_motion()
+
+    def _update_imu_noise(self) -> None:
+        """Apply the measured IMU densities (never below the configured ones) when they
+        moved by more than the update ratio."""
+        measured = self._imu_monitor.densities()
+        if measured is None:
+            return
+        base, now = self._noise, self._filter.core.noise
+        gyro, accel = max(base.gyro_noise, measured[0]), max(base.accel_noise, measured[1])
+        ratio = self.config.adaptation.imu_noise_update_ratio
+        if max(gyro / now.gyro_noise, now.gyro_noise / gyro, accel / now.accel_noise, now.accel_noise / accel) > ratio:
+            noise = dataclasses.replace(base, gyro_noise=gyro, accel_noise=accel)
+            self._filter.core.set_noise(noise)
+
+    def _try_motion(self) -> None:
+        """Start from the in-motion fit if it is ready; else note what it waits for."""
+        sol = self._motion.solve()
+        if sol is None:
+            waiting = f"rest: {self._aligner.waiting_for()}; motion: {self._motion.status}"
+            if waiting != self._alignment["waiting_for"]:
+                log.info("estimator aligning, waiting for %s", waiting)
+            self._alignment["waiting_for"] = waiting
+            return
+        samples = self._motion.imu_from(sol.t)
+        f = self._filter
+        f.start(sol.t, samples[0][1], sol.x, sol.P)
+        for t, u in samples[1:]:
+            f.add_imu(t, u)
+        # Fixes after the fitted window are fused as usual (held if the IMU is not there yet).
+        self._held = [fix for fix in self._motion.fixes_after(sol.t_last_fix)]
+        while self._held and self._held[0].t <= f.newest.t:
+            self._fuse_gnss(self._held.pop(0))
+        self._on_aligned("motion", sol.t, f"GNSS + IMU fit, heading sigma {math.degrees(sol.heading_sigma):.1f} deg, "
+                                          f"reduced chi2 {sol.reduced_chi2:.2f}")
+
+    def _on_aligned(self, mode: str, t: float, how: str) -> None:
+        self._alignment = {"mode": mode, "t": t, "waiting_for": None, "how": how}
+        log.info("estimator aligned (%s) at t=%.3f: %s", mode, t, how)
 
     def add_gnss(self, fix: GnssFix) -> str:
         """Fuse a fix's position (and velocity where it has one); returns the position's
@@ -131,24 +212,67 @@ class Estimator:
         with self._lock:
             if not self._filter.started:
                 self._aligner.add_fix(fix)
+                self._motion.add_fix(fix)
+                self._try_motion()
                 return "aligning"
-            result = self._filter.fuse("gnss", fix.t, partial(gnss.innovation, fix=fix, lever_arm=self._lever,
-                                                              noise=self._noise))
-            if self.config.use_gnss_velocity and fix.velocity is not None:
-                self._filter.fuse("gnss_velocity", fix.t, partial(
-                    velocity.innovation, fix=fix, lever_arm=self._lever, noise=self._noise,
-                    min_speed=self.config.gnss_velocity_min_speed_mps))
-            return result
+            if fix.t > self._filter.newest.t:
+                # Valid after the newest IMU sample: held until the IMU reaches it, not
+                # fused on an extrapolation.
+                self._held.append(fix)
+                self._held.sort(key=lambda h: h.t)
+                if len(self._held) > MAX_HELD_FIXES:
+                    del self._held[0]
+                    self._held_dropped += 1
+                return "held"
+            return self._fuse_gnss(fix)
+
+    def _fuse_gnss(self, fix: GnssFix) -> str:
+        result = self._fuse("gnss", fix.t, partial(gnss.innovation, fix=fix, lever_arm=self._lever,
+                                                   noise=self._noise))
+        if self.config.use_gnss_velocity and fix.velocity is not None:
+            self._fuse("gnss_velocity", fix.t, partial(
+                velocity.innovation, fix=fix, lever_arm=self._lever, noise=self._noise,
+                min_speed=self.config.gnss_velocity_min_speed_mps))
+        return result
+
+    def _fuse(self, kind: str, t: float, build) -> str:
+        """Fuse through the history, then record the aid-source status of the measurement's
+        first fusion and (GNSS position) adapt the process noise on its NIS."""
+        first: list[Innovation | None] = []
+
+        def capture(nom, dt):
+            inn = build(nom, dt)
+            if not first:
+                first.append(inn)
+            return inn
+
+        result = self._filter.fuse(kind, t, capture)
+        inn = first[0] if first else None
+        status = self._aid[AID_SOURCES[kind]]
+        status["time_last_measurement"] = t
+        status["result"] = result
+        if inn is not None and inn.S is not None:
+            threshold = self._filter.gates[kind].threshold(len(inn.residual))
+            status.update(innovation=inn.residual.tolist(), innovation_variance=np.diag(inn.S).tolist(),
+                          test_ratio=inn.nis / threshold, fused=result in ("accepted", "recovered"))
+            if status["fused"]:
+                status["time_last_fuse"] = t
+            if kind == "gnss":
+                self._filter.core.q_scale = self._adapter.update(inn.nis, len(inn.residual), threshold)
+        else:
+            status["fused"] = False
+        return result
 
     def add_mag(self, sample: MagSample) -> str:
         """Fuse a magnetometer heading; returns the outcome."""
         with self._lock:
             if not self._filter.started:
                 self._aligner.add_mag(float(sample.t), np.asarray(sample.field, dtype=float))
+                self._motion.add_mag(float(sample.t), np.asarray(sample.field, dtype=float))
                 return "aligning"
             if not self.config.use_mag:
                 return "disabled"
-            return self._filter.fuse("mag", sample.t, partial(
+            return self._fuse("mag", sample.t, partial(
                 mag.innovation, sample=sample, calibration=self.config.mag_calibration,
                 declination=self.config.mag_declination_rad, noise=self._noise,
                 norm_tolerance=self._mag_tolerance))
@@ -162,18 +286,25 @@ class Estimator:
                 self._attitude_skipped += 1
                 return "skipped"
             self._last_attitude_t = sample.t
-            return self._filter.fuse("attitude", sample.t, partial(attitude.innovation, sample=sample,
+            return self._fuse("attitude", sample.t, partial(attitude.innovation, sample=sample,
                                                                    noise=self._noise))
 
     def initialize(self, state: NavState, imu: ImuSample) -> None:
         """Start from a known state instead of aligning (replay, tests, in-air restart).
-        ``state.covariance`` (15, 15) is required; ``imu`` is the sample at ``state.t``."""
+        ``state.covariance`` (15, 15) is required, in the error-state order
+        ``[δp, δθ, δv, δb_g, δb_a]`` — not the state's (p, v, q) order: index it with the
+        named blocks of :class:`~estimator.measurements.ErrorBlock`, or build it with
+        :func:`~estimator.measurements.error_covariance`. ``imu`` is the sample at
+        ``state.t``."""
         if state.covariance is None:
-            raise ValueError("initialize needs state.covariance")
+            raise ValueError("initialize needs state.covariance (see error_covariance)")
+        if np.shape(state.covariance) != (N_ERR, N_ERR):
+            raise ValueError(f"initialize needs a ({N_ERR}, {N_ERR}) covariance, got {np.shape(state.covariance)}")
         x = tuple(np.concatenate([state.p, state.v, state.q, state.gyro_bias, state.accel_bias]).tolist())
         u = (*np.asarray(imu.gyro, dtype=float).tolist(), *np.asarray(imu.accel, dtype=float).tolist())
         with self._lock:
             self._filter.start(float(state.t), u, x, np.array(state.covariance, dtype=float))
+            self._on_aligned("initialize", float(state.t), "initialize() called")
 
     # --- outputs ------------------------------------------------------------------------
 
@@ -192,16 +323,41 @@ class Estimator:
 
     def state_at(self, t: float) -> NavState | None:
         """The estimate at time ``t``: from the history (propagated from the node before
-        ``t``), extrapolated past the newest sample, None before the history or alignment."""
+        ``t``), extrapolated past the newest sample, None before the history or alignment.
+        Held fixes (valid after the newest IMU sample, up to ``t``) are fused into the
+        extrapolation at their own times — into this answer only; the filter fuses them
+        when the IMU stream reaches them."""
         with self._lock:
             if not self._filter.started:
                 return None
-            found = self._filter.state_at(float(t))
-            return None if found is None else _nav_state(float(t), *found)
+            t = float(t)
+            f = self._filter
+            if not self._held or t <= f.newest.t or self._held[0].t > t:
+                found = f.state_at(t)
+                return None if found is None else _nav_state(t, *found)
+            node, core = f.newest, f.core
+            x, P, imu, t_cur = node.x, node.P, node.imu, node.t
+            for fix in self._held:
+                if fix.t > t:
+                    break
+                if fix.t > t_cur:
+                    x, P = core.predict(x, P, imu, imu, fix.t - t_cur)
+                    t_cur = fix.t
+                inn = gnss.innovation(Nominal(x, imu), 0.0, fix=fix, lever_arm=self._lever, noise=self._noise)
+                if inn is not None:
+                    x, P, _, _ = core.correct(x, P, inn, f.gates["gnss"].threshold(len(inn.residual)))
+            if t > t_cur:
+                x, P = core.predict(x, P, imu, imu, t - t_cur)
+            return _nav_state(t, x, P, imu)
 
     def health(self) -> dict:
         """Counters per measurement kind (accepted, rejected, recovered, dropped, invalid,
-        NIS statistics), IMU counts, history size and replay work."""
+        NIS statistics), IMU counts, history size and replay work; ``alignment`` (mode, or
+        what it waits for); ``aid_sources`` per source (``gnss_pos``, ``gnss_vel``,
+        ``mag_heading``, ``fc_tilt``): last innovation, innovation variance, test ratio
+        (NIS / gate threshold, > 1 rejected), fused, times of the last measurement and of
+        the last fusion (failsafes should use ``time_last_fuse``); ``adaptation``
+        (process-noise scale, recent NIS/dof) and ``diverged`` (from the NIS, not σ)."""
         with self._lock:
             f = self._filter
             return {
@@ -213,8 +369,20 @@ class Estimator:
                 "history_nodes": len(f.nodes),
                 "history_capacity": f.capacity,
                 "replayed_steps": f.replayed_steps,
+                "gnss_held": len(self._held),
+                "gnss_held_dropped": self._held_dropped,
+                "alignment": dict(self._alignment),
+                "aid_sources": {name: dict(v) for name, v in self._aid.items()},
+                "adaptation": {**self._adapter.status(), "gyro_noise": f.core.noise.gyro_noise,
+                               "accel_noise": f.core.noise.accel_noise},
+                "diverged": self._adapter.diverged,
                 **{kind: gate.stats() for kind, gate in f.gates.items()},
             }
+
+
+def _aid_status() -> dict:
+    return {"innovation": None, "innovation_variance": None, "test_ratio": float("nan"), "fused": False,
+            "result": None, "time_last_measurement": None, "time_last_fuse": None}
 
 
 def _nav_state(t: float, x: State, P: np.ndarray, imu: tuple) -> NavState:

@@ -9,6 +9,13 @@ the calibration is ``m = W (raw - b)`` with ``W = (M / k)^½`` the symmetric squ
 
 A rotation part of ``S`` (non-symmetric soft iron, or a misaligned sensor) is invisible to
 any fit of field magnitudes alone and remains as a heading error; keep the sensor aligned.
+
+Two checks keep a fit of too narrow a rotation from being accepted. Coverage is measured on
+the raw directions about the fitted centre, not on the calibrated output: the soft-iron
+matrix of an under-determined fit stretches a small patch over much of the sphere (a 6 %
+patch read as 44 % that way). And a design matrix whose condition number exceeds
+``MAX_CONDITION`` (about 7 for a full rotation, 15 for a hemisphere, 50-150 for a 6 %
+patch) is refused as degenerate: its ellipsoid, centre included, is not determined.
 """
 from __future__ import annotations
 
@@ -23,7 +30,7 @@ class MagCalibration:
     (3, 3) symmetric. ``fitted`` is False for the identity default, whose output has the
     sensor's own units (then the filter cannot check the field norm for interference).
     ``residual_rms``: RMS of ``|calibrated| - 1`` over the fit data; ``coverage``: share
-    of 32 evenly spread directions the calibrated data visited (0-1)."""
+    of 32 evenly spread directions the raw data visited about the fitted centre (0-1)."""
 
     offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
     matrix: np.ndarray = field(default_factory=lambda: np.eye(3))
@@ -45,6 +52,9 @@ def _fibonacci_sphere(n: int) -> np.ndarray:
 
 
 _BINS = _fibonacci_sphere(32)
+
+MAX_CONDITION = 30.0
+"""Largest condition number of the (centred, scaled) design matrix accepted by the fit."""
 
 
 def coverage(unit_vectors: np.ndarray) -> float:
@@ -68,8 +78,9 @@ def fit_ellipsoid(raw: np.ndarray, min_coverage: float = 0.0) -> MagCalibration:
     x, y, z = ((raw - mu) / scale).T
     D = np.stack([x * x, y * y, z * z, 2 * x * y, 2 * x * z, 2 * y * z, 2 * x, 2 * y, 2 * z], axis=1)
     s = np.linalg.svd(D, compute_uv=False)
-    if s[-1] < 1e-8 * s[0]:
-        raise ValueError("rotation sequence does not determine an ellipsoid (degenerate data)")
+    if s[-1] < s[0] / MAX_CONDITION:
+        raise ValueError(f"rotation sequence does not determine an ellipsoid (degenerate data: condition "
+                         f"number {s[0] / max(s[-1], 1e-300):.3g} > {MAX_CONDITION:g}); rotate through more attitudes")
     v, *_ = np.linalg.lstsq(D, np.ones(len(raw)), rcond=None)
     M = np.array([[v[0], v[3], v[4]], [v[3], v[1], v[5]], [v[4], v[5], v[2]]])
     g = v[6:9]
@@ -80,9 +91,9 @@ def fit_ellipsoid(raw: np.ndarray, min_coverage: float = 0.0) -> MagCalibration:
         raise ValueError("fitted quadric is not an ellipsoid")
     W = (evecs * np.sqrt(evals)) @ evecs.T / scale
     cal = MagCalibration(offset=mu + scale * centre, matrix=W, fitted=True)
-    calibrated = cal.apply(raw)
-    norms = np.linalg.norm(calibrated, axis=1)
-    cov = coverage(calibrated / norms[:, None])
+    norms = np.linalg.norm(cal.apply(raw), axis=1)
+    centred = raw - cal.offset
+    cov = coverage(centred / np.linalg.norm(centred, axis=1)[:, None])
     if cov < min_coverage:
         raise ValueError(f"rotation sequence covers {cov:.0%} of directions, need {min_coverage:.0%}")
     return MagCalibration(offset=cal.offset, matrix=W, fitted=True,

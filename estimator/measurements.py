@@ -11,6 +11,33 @@ from enum import IntEnum
 import numpy as np
 
 
+class ErrorBlock:
+    """Named blocks of the (15,) error state and its (15, 15) covariance, in the order
+    ``[δp, δθ, δv, δb_g, δb_a]`` — not the nominal state's (p, v, q, ...) order. Index a
+    covariance by name (``P[ErrorBlock.VELOCITY, ErrorBlock.VELOCITY]``) or build one with
+    :func:`error_covariance`. ``ATTITUDE`` is the world-frame rotation error (its z is
+    heading)."""
+
+    POSITION = slice(0, 3)
+    ATTITUDE = slice(3, 6)
+    VELOCITY = slice(6, 9)
+    GYRO_BIAS = slice(9, 12)
+    ACCEL_BIAS = slice(12, 15)
+    SIZE = 15
+
+
+def error_covariance(position: float, attitude: float, velocity: float, gyro_bias: float,
+                     accel_bias: float) -> np.ndarray:
+    """Diagonal (15, 15) error covariance from 1-σ values by name (m, rad, m/s, rad/s,
+    m/s²), each a scalar or (3,): for :meth:`Estimator.initialize`."""
+    P = np.zeros((ErrorBlock.SIZE, ErrorBlock.SIZE))
+    for block, sigma in ((ErrorBlock.POSITION, position), (ErrorBlock.ATTITUDE, attitude),
+                         (ErrorBlock.VELOCITY, velocity), (ErrorBlock.GYRO_BIAS, gyro_bias),
+                         (ErrorBlock.ACCEL_BIAS, accel_bias)):
+        P[block, block] = np.diag(np.broadcast_to(np.asarray(sigma, dtype=float) ** 2, (3,)))
+    return P
+
+
 class FixQuality(IntEnum):
     """NMEA GGA fix quality indicator."""
 
@@ -82,7 +109,8 @@ class NavState:
     ``p`` ENU position (m), ``v`` ENU velocity (m/s), ``q`` body -> world quaternion,
     ``omega`` bias-corrected body rate (rad/s), ``gyro_bias`` (rad/s), ``accel_bias`` (m/s²),
     ``covariance`` error-state covariance with blocks
-    ``[δp, δθ, δv, δb_g, δb_a]`` (15, 15) where δθ is the world-frame attitude error.
+    ``[δp, δθ, δv, δb_g, δb_a]`` (15, 15) where δθ is the world-frame attitude error: index
+    it with :class:`ErrorBlock`.
     """
 
     t: float

@@ -38,12 +38,22 @@ def innovation(nom: Nominal, dt: float, sample: MagSample, calibration: MagCalib
     if norm_tolerance is not None and abs(norm - 1.0) > norm_tolerance:
         return None
     m = nom.rotation_at(dt) @ (field_b / norm)
-    h2 = m[0] * m[0] + m[1] * m[1]
-    if h2 < min_horizontal ** 2:
+    residual, h = heading_residual(m, declination, min_horizontal)
+    if h is None:
         return None
     H = np.zeros((1, N_ERR))
-    H[0, 3] = -m[2] * m[0] / h2
-    H[0, 4] = -m[2] * m[1] / h2
-    H[0, 5] = 1.0
-    residual = wrap_angle(0.5 * math.pi - declination - math.atan2(m[1], m[0]))
-    return Innovation(np.array([residual]), H, np.array([[noise.mag_sigma ** 2 / h2]]), frozen=TILT)
+    H[0, 3:6] = h
+    return Innovation(np.array([residual]), H, np.array([[noise.mag_sigma ** 2 / (m[0] * m[0] + m[1] * m[1])]]),
+                      frozen=TILT)
+
+
+def heading_residual(m: np.ndarray, declination: float,
+                     min_horizontal: float = 0.1) -> tuple[float, np.ndarray | None]:
+    """Heading residual of a unit field ``m`` rotated into the world with the estimated
+    attitude, and its row (3,) with respect to the world-frame attitude error (see the
+    module docstring); ``(nan, None)`` when the field is too vertical to give a heading."""
+    h2 = m[0] * m[0] + m[1] * m[1]
+    if h2 < min_horizontal ** 2:
+        return float("nan"), None
+    h = np.array([-m[2] * m[0] / h2, -m[2] * m[1] / h2, 1.0])
+    return float(wrap_angle(0.5 * math.pi - declination - math.atan2(m[1], m[0]))), h
