@@ -53,8 +53,11 @@ class NoiseParams:
 
     gyro_noise: float = field(default=8.7e-4, metadata={"range": (0.0, 1.0), "unit": "rad/s/sqrt(Hz)"})
     accel_noise: float = field(default=5.0e-3, metadata={"range": (0.0, 10.0), "unit": "m/s^2/sqrt(Hz)"})
-    gyro_bias_walk: float = field(default=1.0e-4, metadata={"range": (0.0, 100.0), "unit": "rad/s^2/sqrt(Hz)"})
-    accel_bias_walk: float = field(default=1.0e-3, metadata={"range": (0.0, 10.0), "unit": "m/s^3/sqrt(Hz)"})
+    # Bias random walks of a consumer MEMS IMU in flight (PX4 EKF2's EKF2_GYR_B_NOISE and
+    # EKF2_ACC_B_NOISE defaults): temperature, vibration rectification and g-sensitivity
+    # move the biases far faster than a datasheet's bias instability at rest.
+    gyro_bias_walk: float = field(default=1.0e-3, metadata={"range": (0.0, 100.0), "unit": "rad/s^2/sqrt(Hz)"})
+    accel_bias_walk: float = field(default=3.0e-3, metadata={"range": (0.0, 10.0), "unit": "m/s^3/sqrt(Hz)"})
     # Extra unmodelled-dynamics noise directly on the error states; zero for a physical
     # model, non-zero only to express the thesis' additive Q matrices.
     position_walk: float = field(default=0.0, metadata={"range": (0.0, 10.0), "unit": "m/sqrt(s)"})

@@ -150,8 +150,12 @@ def fit(kin: Kinematics, fixes: list[tuple[float, np.ndarray, np.ndarray]], leve
     # The variance factor of the fit scales its covariance: the white-noise model of the
     # accelerometer is pessimistic for vibration (high-frequency, it hardly integrates into
     # position) and optimistic for slow errors. With few degrees of freedom the factor is
-    # itself too uncertain to shrink the covariance.
-    cov = np.linalg.pinv(info) * (red if dof >= config.min_dof_to_shrink else max(1.0, red))
+    # itself too uncertain to shrink the covariance, and it never shrinks it more than 10x.
+    # A tiny prior keeps the inverse finite where the data say nothing (a heading without
+    # acceleration): there its σ comes out huge, as it should, not zero as a pseudo-inverse
+    # would make it.
+    cov = np.linalg.inv(info + 1e-9 * np.trace(info) / 9.0 * np.eye(9))
+    cov *= max(red, 0.1) if dof >= config.min_dof_to_shrink else max(1.0, red)
     heading_sigma = math.sqrt(max(float(cov[8, 8]), 0.0))
     if heading_sigma > config.max_heading_sigma_rad:
         return None, (f"heading not observable yet (sigma {math.degrees(heading_sigma):.1f} deg): "
@@ -301,5 +305,5 @@ class MotionAligner:
             mags = [mags[i] for i in np.linspace(0, len(mags) - 1, c.mag_samples).astype(int)]
         sol, reason = fit(kin, fixes, self.lever_arm, self.noise.accel_noise, mags, self.noise.mag_sigma,
                           self.declination, c)
-        self.status = "solved" if sol is not None else f"in motion: {reason}"
+        self.status = "solved" if sol is not None else reason
         return sol
