@@ -7,7 +7,8 @@ Over a window of fixes the gyro gives the body's rotation relative to the window
 
     z(t) = p₀ + v₀ τ + ½ g τ² + R₀ (α(t) + ΔR(t) l),     τ = t - t₀
 
-with unknowns ``p₀, v₀`` (linear) and the start attitude ``R₀``. Gravity makes the tilt of
+with unknowns ``p₀, v₀`` (linear) and the start attitude ``R₀``; a receiver velocity
+(RMC/VTG), where a fix has one, adds ``v(t) = v₀ + g τ + R₀ β(t)`` (``β = ∫ ΔR f``). Gravity makes the tilt of
 ``R₀`` observable at once; the heading becomes observable as soon as the vehicle
 accelerates horizontally (the horizontal specific force must point where the GNSS track
 bends). A Gauss-Newton fit from a bank of heading hypotheses (the cost is not convex in
@@ -84,8 +85,8 @@ class Solution:
 
 
 class Kinematics:
-    """The IMU integrated from a start sample: per sample ``ΔR`` (n, 3, 3), ``α`` (n, 3)
-    (the double integral of the rotated specific force) and times (n,)."""
+    """The IMU integrated from a start sample: per sample ``ΔR`` (n, 3, 3), ``β`` and ``α``
+    (n, 3) (the single and double integrals of the rotated specific force) and times (n,)."""
 
     def __init__(self, t: np.ndarray, imu: np.ndarray):
         n = len(t)
@@ -105,14 +106,17 @@ class Kinematics:
             beta[k] = beta[k - 1] + f * dt
             alpha[k] = alpha[k - 1] + beta[k - 1] * dt + f * (0.5 * dt * dt)
             dR[k] = np.array(_matrix_rows(q)).reshape(3, 3)
-        self.t, self.dR, self.alpha, self.beta = t, dR, alpha, beta
+        self.t, self.dR, self.alpha, self.beta, self.omega = t, dR, alpha, beta, imu[:, :3]
 
-    def at(self, tq: float) -> tuple[np.ndarray, np.ndarray]:
-        """``(ΔR, α)`` at time ``tq``, linearly between samples (a 120 Hz IMU moves less
-        than a millimetre of α in between)."""
+    def at(self, tq: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(ΔR, α, β, ω)`` at time ``tq``: α and β linearly between samples (a 120 Hz IMU
+        moves less than a millimetre of α in between), ΔR and the body rate ω of the
+        nearer sample."""
         k = int(np.clip(np.searchsorted(self.t, tq) - 1, 0, len(self.t) - 2))
         f = (tq - self.t[k]) / (self.t[k + 1] - self.t[k])
-        return (self.dR[k] if f < 0.5 else self.dR[k + 1]), self.alpha[k] + f * (self.alpha[k + 1] - self.alpha[k])
+        n = k if f < 0.5 else k + 1
+        return (self.dR[n], self.alpha[k] + f * (self.alpha[k + 1] - self.alpha[k]),
+                self.beta[k] + f * (self.beta[k + 1] - self.beta[k]), self.omega[n])
 
 
 def _rot_to_quat(R: np.ndarray) -> np.ndarray:
@@ -120,21 +124,30 @@ def _rot_to_quat(R: np.ndarray) -> np.ndarray:
     return quat.normalize(quat.from_matrix(u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt))
 
 
-def fit(kin: Kinematics, fixes: list[tuple[float, np.ndarray, np.ndarray]], lever_arm: np.ndarray,
-        accel_noise: float, mags: list[tuple[float, np.ndarray]], mag_sigma: float, declination: float,
+def fit(kin: Kinematics, fixes: list[tuple], lever_arm: np.ndarray, accel_noise: float, velocity_sigma: float,
+        mags: list[tuple[float, np.ndarray]], mag_sigma: float, declination: float,
         config: MotionAlignmentConfig) -> tuple[Solution | None, str]:
-    """Fit ``(p₀, v₀, R₀)`` at ``kin.t[0]`` to ``fixes`` ``(t, antenna ENU, σ)`` and the
-    unit body fields ``mags`` ``(t, m)``; returns the solution, or None and the reason it is
-    not trusted yet."""
+    """Fit ``(p₀, v₀, R₀)`` at ``kin.t[0]`` to ``fixes`` ``(t, antenna ENU, σ[, GnssFix])``
+    (the fix's velocity used where it has one, σ at least ``velocity_sigma``) and the unit
+    body fields ``mags`` ``(t, m)``; returns the solution, or None and the reason it is not
+    trusted yet."""
     t0 = kin.t[0]
     tau = np.array([f[0] - t0 for f in fixes])
     sig2 = np.array([f[2] for f in fixes]) ** 2 + (accel_noise ** 2 * tau ** 3 / 3.0)[:, None]
     geo = [kin.at(f[0]) for f in fixes]
+    # Receiver velocities (RMC/VTG) where the fixes carry them: the antenna's horizontal
+    # velocity v₀ + g τ + R₀ (β + ΔR (ω x l)).
+    vel = [(k, f[3].velocity, max(f[3].velocity_sigma or 0.0, velocity_sigma)) for k, f in enumerate(fixes)
+           if len(f) > 3 and f[3].velocity is not None and np.all(np.isfinite(f[3].velocity))]
     problem = _Problem(
         tau=tau,
         known=np.array([f[1] for f in fixes]) - 0.5 * _G * (tau ** 2)[:, None],
-        a=np.array([al + dR @ lever_arm for dR, al in geo]),
+        a=np.array([al + dR @ lever_arm for dR, al, _, _ in geo]),
         w=1.0 / sig2.reshape(-1),
+        vel_tau=np.array([tau[k] for k, _, _ in vel]),
+        vel_known=np.array([np.asarray(v, dtype=float) - (_G * tau[k])[:2] for k, v, _ in vel]).reshape(-1, 2),
+        vel_b=np.array([geo[k][2] + geo[k][0] @ np.cross(geo[k][3], lever_arm) for k, _, _ in vel]).reshape(-1, 3),
+        vel_w=np.repeat([1.0 / (s * s + accel_noise ** 2 * tau[k]) for k, _, s in vel], 2),
         mag_dirs=[kin.at(tm)[0] @ m for tm, m in mags],
         mag_sigma=mag_sigma, declination=declination)
     # Tilt guess: the window's mean specific force, in the start frame, points up.
@@ -143,7 +156,7 @@ def fit(kin: Kinematics, fixes: list[tuple[float, np.ndarray, np.ndarray]], leve
         quat.exp(np.array([0.0, 0.0, 2.0 * math.pi * k / config.hypotheses])), tilt)))
         for k in range(config.hypotheses)), key=lambda r: r[0])
     cost, R0, lin, info = results[0]
-    dof = len(problem.w) + len(problem.mag_dirs) - 9
+    dof = len(problem.w) + len(problem.vel_w) + len(problem.mag_dirs) - 9
     red = cost / max(1, dof)
     if red > config.max_reduced_chi2:
         return None, f"fixes not explained by the IMU's motion (reduced chi2 {red:.1f})"
@@ -181,12 +194,18 @@ def fit(kin: Kinematics, fixes: list[tuple[float, np.ndarray, np.ndarray]], leve
 class _Problem:
     """The weighted least-squares problem of :func:`fit`: ``tau`` (m,), ``known`` (m, 3) the
     fixes minus gravity's part, ``a`` (m, 3) ``α + ΔR l`` in the start frame, ``w`` (3m,)
-    weights, ``mag_dirs`` unit fields rotated into the start frame."""
+    weights; velocities: ``vel_tau`` (k,), ``vel_known`` (k, 2) minus gravity's part,
+    ``vel_b`` (k, 3) ``β + ΔR (ω x l)``, ``vel_w`` (2k,); ``mag_dirs`` unit fields rotated
+    into the start frame."""
 
     tau: np.ndarray
     known: np.ndarray
     a: np.ndarray
     w: np.ndarray
+    vel_tau: np.ndarray
+    vel_known: np.ndarray
+    vel_b: np.ndarray
+    vel_w: np.ndarray
     mag_dirs: list
     mag_sigma: float
     declination: float
@@ -194,17 +213,20 @@ class _Problem:
     def linearise(self, R0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """``(residual, J, weights, (p₀, v₀))`` about ``R₀``, with ``p₀, v₀`` eliminated by
         their weighted least squares for this ``R₀`` (they enter linearly)."""
-        m = len(self.tau)
-        J = np.zeros((3 * m, 9))
-        J[:, 0:3] = np.tile(np.eye(3), (m, 1))
-        J[:, 3:6] = (self.tau[:, None, None] * np.eye(3)).reshape(3 * m, 3)
-        ra = self.a @ R0.T
-        r = (self.known - ra).reshape(-1)
-        JW = J[:, :6] * self.w[:, None]
+        m, k = len(self.tau), len(self.vel_tau)
+        J = np.zeros((3 * m + 2 * k, 9))
+        J[:3 * m, 0:3] = np.tile(np.eye(3), (m, 1))
+        J[:3 * m, 3:6] = (self.tau[:, None, None] * np.eye(3)).reshape(3 * m, 3)
+        J[3 * m:, 3:5] = np.tile(np.eye(2), (k, 1))
+        ra, rb = self.a @ R0.T, self.vel_b @ R0.T
+        r = np.concatenate([(self.known - ra).reshape(-1), (self.vel_known - rb[:, :2]).reshape(-1)])
+        w = np.concatenate([self.w, self.vel_w])
+        JW = J[:, :6] * w[:, None]
         lin = np.linalg.solve(JW.T @ J[:, :6], JW.T @ r)
         r = r - J[:, :6] @ lin
-        J[:, 6:9] = -quat.skew(ra).reshape(3 * m, 3)
-        rows, res, wts = [J], [r], [self.w]
+        J[:3 * m, 6:9] = -quat.skew(ra).reshape(3 * m, 3)
+        J[3 * m:, 6:9] = -quat.skew(rb)[:, :2].reshape(2 * k, 3)
+        rows, res, wts = [J], [r], [w]
         for d in self.mag_dirs:
             mw = R0 @ d
             rm, h = heading_residual(mw, self.declination)
@@ -303,7 +325,7 @@ class MotionAligner:
         mags = [m for m in self._mags if kin.t[0] <= m[0] <= kin.t[-1]]
         if len(mags) > c.mag_samples:
             mags = [mags[i] for i in np.linspace(0, len(mags) - 1, c.mag_samples).astype(int)]
-        sol, reason = fit(kin, fixes, self.lever_arm, self.noise.accel_noise, mags, self.noise.mag_sigma,
-                          self.declination, c)
+        sol, reason = fit(kin, fixes, self.lever_arm, self.noise.accel_noise, self.noise.gnss_velocity_sigma,
+                          mags, self.noise.mag_sigma, self.declination, c)
         self.status = "solved" if sol is not None else reason
         return sol

@@ -45,11 +45,13 @@ def _truth_at(run, t):
     return run.p[i], run.v[i], run.q[i]
 
 
-@pytest.mark.parametrize("latency", [0.0, 0.4])
-def test_starts_in_flight_without_a_call(run, latency):
+@pytest.mark.parametrize("latency, velocity", [(0.0, False), (0.4, False), (0.0, True)])
+def test_starts_in_flight_without_a_call(run, latency, velocity):
     """Fed from t = 4 s (2 m/s and more, turning): initialised within 3 s of the first fix
-    with the heading within 3 deg, by the motion fit, and then tracking."""
-    r = syn.generate(syn.SyntheticSpec(duration=12.0, seed=5, gnss_latency=latency)) if latency else run
+    with the heading within 3 deg, by the motion fit (with the receiver's velocity where
+    the fixes carry one), and then tracking."""
+    r = run if not (latency or velocity) else syn.generate(syn.SyntheticSpec(
+        duration=12.0, seed=5, gnss_latency=latency, gnss_velocity_sigma=0.05 if velocity else None))
     est = Estimator(_config(r, gnss_latency_s=latency))
     first_fix, last_fix, aligned_at = _feed_from(r, est, 4.0, until=4.0 + 3.0 + latency)
     assert aligned_at is not None and aligned_at - first_fix <= 3.0 + latency

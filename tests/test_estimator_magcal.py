@@ -56,3 +56,15 @@ def test_heading_after_calibration_within_one_degree():
     # The same distorted sensor uncalibrated misleads the heading (and the gate).
     raw = syn.evaluate(Estimator(EstimatorConfig(mag_declination_rad=spec.declination)), run)
     assert np.degrees(np.sqrt(np.mean(raw.euler[k, 2] ** 2))) > 2 * yaw
+
+
+def test_a_patch_is_not_a_calibration():
+    """Attitudes within 28° of one (a 6 % cap of directions), noisy as a real sensor: the fit
+    is refused as degenerate, or else its coverage, measured on the raw directions, is low."""
+    rng = np.random.default_rng(4)
+    z = rng.uniform(math.cos(math.radians(28.0)), 1.0, 400)
+    phi = rng.uniform(0.0, 2 * math.pi, 400)
+    r = np.sqrt(1 - z * z)
+    u = np.stack([r * np.cos(phi), r * np.sin(phi), z], -1) + rng.normal(0.0, 0.05, (400, 3))
+    with pytest.raises(ValueError, match="degenerate|covers"):
+        fit_ellipsoid(u @ SOFT.T + HARD, min_coverage=0.5)

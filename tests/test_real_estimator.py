@@ -76,3 +76,12 @@ def test_starts_in_flight_and_tracks_real_imu(ansfl, delay, rmse_max):
     assert h["alignment"]["mode"] == "motion"
     # The vibrating DOT is measured as such (0.1-0.4 m/s²/√Hz), far above the datasheet-grade floor.
     assert h["adaptation"]["accel_noise"] > 0.1
+
+
+def test_straight_flight_magnetometer_is_not_a_calibration():
+    """The raw DOT magnetometer of a straight-line flight: too few attitudes to fit an
+    ellipsoid, refused instead of accepted as a calibration."""
+    from estimator import fit_ellipsoid
+    a = np.genfromtxt(DATA / "ansfl_StraightLine_RAW_XsensDOT1_20220707_111110.csv", delimiter=",", skip_header=1)
+    with pytest.raises(ValueError, match="degenerate"):
+        fit_ellipsoid(a[:, 10:13])
