@@ -112,6 +112,8 @@ class Estimator:
         self._aligner = Aligner(config.alignment, noise, self._lever, config.mag_calibration,
                                 config.mag_declination_rad, require_mag=config.use_mag)
         max_latency = max(config.gnss_latency_s, config.mag_latency_s, config.attitude_latency_s)
+        # The motion fit weighs with the configured (floor) densities, not the measured
+        # vibration: its own variance factor sizes the start covariance (see initialization).
         self._motion = MotionAligner(config.motion_alignment, noise, self._lever, config.mag_calibration,
                                      config.mag_declination_rad, config.use_mag, max_latency)
         self._adapter = NoiseAdapter(config.adaptation)
