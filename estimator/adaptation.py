@@ -100,33 +100,41 @@ class NoiseAdapter:
 
 class ImuNoiseMonitor:
     """Per-sample white noise of the gyro and the accelerometer, from second differences
-    of the stream, exponentially averaged over ``time_constant`` s; densities on request."""
+    of the stream (one triple of consecutive samples in every ``stride``: a statistic needs
+    no more, and this runs in the IMU path), exponentially averaged over
+    ``time_constant`` s; densities on request."""
 
-    def __init__(self, time_constant: float):
-        self.time_constant = time_constant
+    def __init__(self, time_constant: float, stride: int = 4):
+        self.time_constant, self.stride = time_constant, stride
         self._u1: tuple | None = None  # the previous two samples
         self._u0: tuple | None = None
         self._t_prev = math.nan
+        self._n = 0
         self._var = [math.nan, math.nan]  # (gyro, accel) per-sample variance, mean over axes
         self._dt = math.nan
 
     def add(self, t: float, imu: tuple) -> None:
-        """One IMU sample (6-tuple); samples must come in time order. Scalar code: this
-        runs once per IMU sample."""
+        """One IMU sample (6-tuple); samples must come in time order."""
         dt = t - self._t_prev
+        if dt <= 0.0:  # a repeated or older stamp is no new sample (NaN: the first one)
+            return
         self._t_prev = t
         u0, u1, self._u0, self._u1 = self._u0, self._u1, self._u1, imu
-        if u0 is None or not dt > 0.0:
+        self._n += 1
+        if u0 is None or self._n % self.stride:
             return
-        d = [(c - 2.0 * b + a) ** 2 for a, b, c in zip(u0, u1, imu)]
-        g, acc = (d[0] + d[1] + d[2]) / 18.0, (d[3] + d[4] + d[5]) / 18.0
+        a0, a1, a2, a3, a4, a5 = u0
+        b0, b1, b2, b3, b4, b5 = u1
+        c0, c1, c2, c3, c4, c5 = imu
+        g = ((c0 - 2.0 * b0 + a0) ** 2 + (c1 - 2.0 * b1 + a1) ** 2 + (c2 - 2.0 * b2 + a2) ** 2) / 18.0
+        acc = ((c3 - 2.0 * b3 + a3) ** 2 + (c4 - 2.0 * b4 + a4) ** 2 + (c5 - 2.0 * b5 + a5) ** 2) / 18.0
         if math.isnan(self._var[0]):
             self._var, self._dt = [g, acc], dt
             return
-        k = min(1.0, dt / self.time_constant)
+        k = min(1.0, self.stride * dt / self.time_constant)
         self._var[0] += k * (g - self._var[0])
         self._var[1] += k * (acc - self._var[1])
-        self._dt += 0.01 * (dt - self._dt)
+        self._dt += 0.05 * (dt - self._dt)
 
     def densities(self) -> tuple[float, float] | None:
         """``(gyro rad/s/√Hz, accel m/s²/√Hz)`` white-noise densities, None before data."""
