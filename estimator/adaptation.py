@@ -16,9 +16,11 @@ filter predicts; one that is quieter than configured runs smaller. The process n
 scaled by ``λ``, adapted by stochastic approximation in log space,
 ``log λ += gain (min(NIS/dof, clip) - 1)``, whose fixed point is exactly ``E[NIS/dof] = 1``
 (within the bounds). The clip (the gate's own threshold per dof) keeps one glitch from
-moving ``λ`` by more than a factor ``exp(gain · clip)``, while a run of rejected fixes —
-the signature of a filter whose Q is too small — raises ``λ`` by the excess itself from the
-``persistent_rejections``-th on, before the gate's recovery has to step in.
+moving ``λ`` by more than a factor ``exp(gain · clip)`` (×1.8 at the defaults), while a run of
+rejected fixes — the signature of a filter whose Q is too small — raises ``λ`` by that
+factor per fix. Stepping by the whole excess of a persistent run was tried and dropped: a
+lasting 5 m GNSS offset (a measurement fault, not process noise) then blew the position σ
+past the service's divergence limit before the gate's recovery could believe the offset.
 
 Divergence is judged on the same statistic, smoothed: the filter is declared diverged
 when the NIS/dof averaged over the last ``window`` fusions stays above ``diverged_nis``
@@ -33,8 +35,7 @@ from dataclasses import dataclass, field
 @dataclass(frozen=True)
 class AdaptationConfig:
     """``enabled``: adapt the process noise; ``gain``: step in log λ per unit of NIS/dof
-    excess; ``persistent_rejections``: consecutive fusions beyond the gate after which λ
-    steps by the log of the excess; ``measure_imu_noise``: take the IMU densities from the stream
+    excess; ``measure_imu_noise``: take the IMU densities from the stream
     (:class:`ImuNoiseMonitor`), averaged over ``imu_noise_time_constant_s``, re-applied when
     they change by more than ``imu_noise_update_ratio``; ``min_scale``/``max_scale``: bounds of λ; ``window``: fusions averaged for the
     divergence test; ``diverged_nis``: its threshold on mean NIS/dof."""
@@ -46,7 +47,6 @@ class AdaptationConfig:
     gain: float = field(default=0.1, metadata={"range": (0.0, 1.0)})
     min_scale: float = field(default=0.1, metadata={"range": (1e-6, 1.0)})
     max_scale: float = field(default=1e4, metadata={"range": (1.0, 1e8)})
-    persistent_rejections: int = field(default=3, metadata={"range": (1, 10000)})
     window: int = field(default=10, metadata={"range": (1, 10000)})
     diverged_nis: float = field(default=10.0, metadata={"range": (1.0, 1e6)})
 
@@ -59,7 +59,6 @@ class NoiseAdapter:
         self.scale = 1.0
         self._log_scale = 0.0
         self._recent: list[float] = []
-        self._over_gate = 0
         self.updates = 0
 
     def update(self, nis: float, dof: int, threshold: float) -> float:
@@ -71,16 +70,8 @@ class NoiseAdapter:
         self._recent.append(ratio)
         del self._recent[:-c.window]
         self.updates += 1
-        clip = threshold / dof
-        self._over_gate = self._over_gate + 1 if ratio > clip else 0
         if c.enabled:
-            step = c.gain * (min(ratio, clip) - 1.0)
-            if self._over_gate >= c.persistent_rejections:
-                # Persistently beyond the gate is no glitch: the process noise is that many
-                # times too small (the predicted part of S dominates then), so step by the
-                # logarithm of the excess instead of creeping at the clipped rate.
-                step += math.log(ratio / clip)
-            self._log_scale += step
+            self._log_scale += c.gain * (min(ratio, threshold / dof) - 1.0)
             self._log_scale = min(max(self._log_scale, math.log(c.min_scale)), math.log(c.max_scale))
             self.scale = math.exp(self._log_scale)
         return self.scale

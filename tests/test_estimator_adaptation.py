@@ -37,9 +37,9 @@ def test_monitor_measures_white_noise_under_motion(rate, gyro_sigma, accel_sigma
 
 
 def test_adapter_matches_the_nis_and_flags_divergence():
-    """An isolated glitch moves the process noise by the clipped step only; persistent
-    over-gate innovations raise it by their excess (to the bound here) and are divergence;
-    too-small ones lower it to the bound."""
+    """Each over-gate innovation raises the process noise by the clipped step only (a glitch
+    is not a reason for more), a run of them is divergence; too-small ones lower it to the
+    bound."""
     thr = 21.1  # chi2(3) at 0.9999
     glitchy = NoiseAdapter(AdaptationConfig())
     for nis in (1000.0, 3.0, 3.0, 1000.0, 3.0, 3.0):
@@ -48,7 +48,7 @@ def test_adapter_matches_the_nis_and_flags_divergence():
     up = NoiseAdapter(AdaptationConfig())
     for _ in range(10):
         up.update(1000.0, 3, thr)
-    assert up.scale == pytest.approx(AdaptationConfig().max_scale) and up.diverged
+    assert up.scale == pytest.approx(math.exp(10 * 0.1 * (thr / 3 - 1)), rel=1e-9) and up.diverged
     down = NoiseAdapter(AdaptationConfig())
     for _ in range(200):
         down.update(0.3, 3, thr)
