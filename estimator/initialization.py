@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import quaternion as quat
-from .ekf import BA, BG, GRAVITY, N_ERR, P_, TH, V, NoiseParams, State, quat_exp, quat_mul, _matrix_rows
+from .ekf import GRAVITY, N_ERR, P_, TH, V, NoiseParams, State, quat_exp, quat_mul
 from .fusion import gnss
 from .fusion.mag import heading_residual
 from .magcal import MagCalibration
@@ -102,10 +102,10 @@ class Kinematics:
             dq = quat_exp(*w.tolist())
             q_mid = quat_mul(q, dq)
             q = quat_mul(q_mid, dq)
-            f = np.array(_matrix_rows(q_mid)).reshape(3, 3) @ (0.5 * (imu[k - 1, 3:] + imu[k, 3:]))
+            f = quat.to_matrix(np.array(q_mid)) @ (0.5 * (imu[k - 1, 3:] + imu[k, 3:]))
             beta[k] = beta[k - 1] + f * dt
             alpha[k] = alpha[k - 1] + beta[k - 1] * dt + f * (0.5 * dt * dt)
-            dR[k] = np.array(_matrix_rows(q)).reshape(3, 3)
+            dR[k] = quat.to_matrix(np.array(q))
         self.t, self.dR, self.alpha, self.beta, self.omega = t, dR, alpha, beta, imu[:, :3]
 
     def at(self, tq: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
