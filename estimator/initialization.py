@@ -8,8 +8,8 @@ Over a window of fixes the gyro gives the body's rotation relative to the window
     z(t) = p₀ + v₀ τ + ½ g τ² + R₀ (α(t) + ΔR(t) l),     τ = t - t₀
 
 with unknowns ``p₀, v₀`` (linear) and the start attitude ``R₀``; a receiver velocity
-(RMC/VTG), where a fix has one, adds ``v(t) = v₀ + g τ + R₀ β(t)`` (``β = ∫ ΔR f``). Gravity makes the tilt of
-``R₀`` observable at once; the heading becomes observable as soon as the vehicle
+(RMC/VTG), where a fix has one, adds ``v(t) = v₀ + g τ + R₀ β(t)`` (``β = ∫ ΔR f``).
+Gravity makes the tilt of ``R₀`` observable at once; the heading becomes observable as soon as the vehicle
 accelerates horizontally (the horizontal specific force must point where the GNSS track
 bends). A Gauss-Newton fit from a bank of heading hypotheses (the cost is not convex in
 heading) finds ``R₀``; its covariance says whether the heading is determined yet, and a
@@ -18,10 +18,12 @@ window, when present, enter the same fit as heading residuals (the model of
 :mod:`.fusion.mag`), so a calibrated magnetometer initialises heading without
 acceleration.
 
-The residual covariance holds the fixes' σ and the accelerometer's white noise doubly
-integrated over τ (``q² τ³ / 3``); the fitted covariance is scaled up by the fit's own
-reduced χ² when the data are rougher than that model, so a vibrating IMU gives an honest,
-wider start rather than an overconfident one.
+The residual covariance holds the fixes' σ and the configured accelerometer white noise
+doubly integrated over τ (``q² τ³ / 3``); the fitted covariance is then scaled by the fit's
+own reduced χ² (up when the data are rougher than that model, as on a vibrating IMU; down
+at most 10x, and only with enough degrees of freedom), so the start is as wide as the data
+say. The filter starts at the window's first IMU sample and re-propagates the buffered IMU
+to now, so the history covers the window for late measurements.
 """
 from __future__ import annotations
 
@@ -32,10 +34,10 @@ import numpy as np
 
 from . import quaternion as quat
 from .ekf import GRAVITY, N_ERR, P_, TH, V, NoiseParams, State, quat_exp, quat_mul
+from .alignment import up_to_world
 from .fusion import gnss
 from .fusion.mag import heading_residual
 from .magcal import MagCalibration
-from .alignment import up_to_world
 from .measurements import GnssFix
 
 _G = np.array([0.0, 0.0, -GRAVITY])
