@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import re
 import threading
 from dataclasses import dataclass, field
 from functools import partial
@@ -45,6 +46,8 @@ AID_SOURCES = {"gnss": "gnss_pos", "gnss_velocity": "gnss_vel", "mag": "mag_head
 DEFAULT_DECLINATION_RAD = math.radians(2.5)
 """The one default magnetic declination (the simulated site's, as in config/estimator.toml):
 set ``mag_declination_rad`` for a real site."""
+
+_NUMBER = re.compile(r"-?\d+(\.\d+)?")
 
 MAX_HELD_FIXES = 16
 """Fixes ahead of the IMU stream kept at most (a stalled IMU must not grow memory)."""
@@ -125,6 +128,7 @@ class Estimator:
         self._held_dropped = 0
         self._aid = {name: _aid_status() for name in AID_SOURCES.values()}
         self._alignment = {"mode": None, "t": None, "waiting_for": "IMU samples and a GNSS fix"}
+        self._waiting_reason = ""
 
     # --- inputs -------------------------------------------------------------------------
 
@@ -188,7 +192,10 @@ class Estimator:
         sol = self._motion.solve()
         if sol is None:
             waiting = f"rest: {self._aligner.waiting_for()}; motion: {self._motion.status}"
-            if waiting != self._alignment["waiting_for"]:
+            # Logged when the reason changes, not its numbers (they change with every fix).
+            reason = _NUMBER.sub("#", waiting)
+            if reason != self._waiting_reason:
+                self._waiting_reason = reason
                 log.info("estimator aligning, waiting for %s", waiting)
             self._alignment["waiting_for"] = waiting
             return

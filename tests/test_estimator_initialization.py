@@ -2,6 +2,7 @@
 while GNSS says the vehicle moves; what alignment waits for is in health()."""
 from __future__ import annotations
 
+import logging
 import math
 
 import numpy as np
@@ -76,10 +77,11 @@ def _still_imu(t):
     return ImuSample(t, np.zeros(3), np.array([0.0, 0.0, GRAVITY]))
 
 
-def test_rest_refused_while_gnss_moves_and_health_says_why():
+def test_rest_refused_while_gnss_moves_and_health_says_why(caplog):
     """A perfectly still-looking IMU (constant velocity, level, no turn) while the fixes
     move at 3 m/s: rest alignment would start with v = 0 and is refused; the motion fit
     cannot see the heading without acceleration and waits, saying so."""
+    caplog.set_level(logging.INFO, logger="estimator")
     est = Estimator(EstimatorConfig(use_mag=False))
     for k in range(1, 1200):
         t = k / 400.0
@@ -89,6 +91,9 @@ def test_rest_refused_while_gnss_moves_and_health_says_why():
     assert not est.aligned
     waiting = est.health()["alignment"]["waiting_for"]
     assert "rest refused" in waiting and "heading not observable" in waiting
+    # The log says it too, on each change of reason, not on each of the 14 fixes.
+    logged = [r.getMessage() for r in caplog.records if r.name == "estimator"]
+    assert any("rest refused" in m and "heading not observable" in m for m in logged) and len(logged) <= 6
 
 
 def test_rest_alignment_still_works_when_gnss_is_still():
