@@ -26,15 +26,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .measurements import ErrorBlock
+
 GRAVITY = 9.80665
 """Standard gravity (m/s²); world gravity vector is ``(0, 0, -GRAVITY)`` in ENU."""
 
-N_ERR = 15
-P_ = slice(0, 3)
-TH = slice(3, 6)
-V = slice(6, 9)
-BG = slice(9, 12)
-BA = slice(12, 15)
+N_ERR = ErrorBlock.SIZE
+P_, TH, V, BG, BA = (ErrorBlock.POSITION, ErrorBlock.ATTITUDE, ErrorBlock.VELOCITY, ErrorBlock.GYRO_BIAS,
+                     ErrorBlock.ACCEL_BIAS)
 YAW = 5
 """Index of δθ_z, the heading component of the world-frame attitude error."""
 TILT = (3, 4)
@@ -54,8 +53,11 @@ class NoiseParams:
 
     gyro_noise: float = field(default=8.7e-4, metadata={"range": (0.0, 1.0), "unit": "rad/s/sqrt(Hz)"})
     accel_noise: float = field(default=5.0e-3, metadata={"range": (0.0, 10.0), "unit": "m/s^2/sqrt(Hz)"})
-    gyro_bias_walk: float = field(default=1.0e-4, metadata={"range": (0.0, 100.0), "unit": "rad/s^2/sqrt(Hz)"})
-    accel_bias_walk: float = field(default=1.0e-3, metadata={"range": (0.0, 10.0), "unit": "m/s^3/sqrt(Hz)"})
+    # Bias random walks of a consumer MEMS IMU in flight (PX4 EKF2's EKF2_GYR_B_NOISE and
+    # EKF2_ACC_B_NOISE defaults): temperature, vibration rectification and g-sensitivity
+    # move the biases far faster than a datasheet's bias instability at rest.
+    gyro_bias_walk: float = field(default=1.0e-3, metadata={"range": (0.0, 100.0), "unit": "rad/s^2/sqrt(Hz)"})
+    accel_bias_walk: float = field(default=3.0e-3, metadata={"range": (0.0, 10.0), "unit": "m/s^3/sqrt(Hz)"})
     # Extra unmodelled-dynamics noise directly on the error states; zero for a physical
     # model, non-zero only to express the thesis' additive Q matrices.
     position_walk: float = field(default=0.0, metadata={"range": (0.0, 10.0), "unit": "m/sqrt(s)"})
@@ -75,12 +77,15 @@ class NoiseParams:
 @dataclass(slots=True)
 class Innovation:
     """A linearised measurement: ``residual`` (m,), ``H`` (m, 15) w.r.t. the error state,
-    ``R`` (m, m), and ``frozen`` error indices the update is not allowed to correct."""
+    ``R`` (m, m), and ``frozen`` error indices the update is not allowed to correct.
+    :meth:`ErrorStateEKF.correct` fills in ``S`` (m, m) and ``nis`` (the aid-source status)."""
 
     residual: np.ndarray
     H: np.ndarray
     R: np.ndarray
     frozen: tuple[int, ...] = ()
+    S: np.ndarray | None = None
+    nis: float = float("nan")
 
 
 class Nominal:
@@ -284,9 +289,16 @@ class ErrorStateEKF:
     """
 
     def __init__(self, noise: NoiseParams):
-        self.noise = noise
-        # Q(dt) = [dt, dt², dt³] @ _q_basis (flat): the process noise of any step length.
-        n = noise
+        # Multiplier on the discrete process noise, set by online adaptation
+        # (estimator.adaptation); 1 is the configured noise.
+        self.q_scale = 1.0
+        self.set_noise(noise)
+
+    def set_noise(self, noise: NoiseParams) -> None:
+        """Set the noise parameters (online adaptation replaces them): Q(dt) =
+        [dt, dt², dt³] @ _q_basis (flat) gives the process noise of any step length, and the
+        per-dt cache built from the old basis goes with it."""
+        self.noise = n = noise
         sa2, sg2 = n.accel_noise ** 2, n.gyro_noise ** 2
         eye = np.eye(3)
         Q = np.zeros((3, N_ERR, N_ERR))
@@ -347,7 +359,8 @@ class ErrorStateEKF:
         T = d[10]
         phi = self.transition(R, a_w, T)
         P1 = np.dot(np.dot(phi, P), phi.T)
-        P1 += self._step(T)[1]
+        Q = self._step(T)[1]
+        P1 += Q if self.q_scale == 1.0 else self.q_scale * Q
         return x1, P1
 
     @staticmethod
@@ -355,9 +368,11 @@ class ErrorStateEKF:
         """Normalised innovation squared ``rᵀ S⁻¹ r`` with ``S = H P Hᵀ + R``; also
         returns ``P Hᵀ`` (15, m) and ``S⁻¹`` for the update."""
         PHt = P @ inn.H.T
-        S_inv = inverse_spd(inn.H @ PHt + inn.R)
+        inn.S = inn.H @ PHt + inn.R
+        S_inv = inverse_spd(inn.S)
         r = inn.residual
-        return float(r @ S_inv @ r), PHt, S_inv
+        inn.nis = float(r @ S_inv @ r)
+        return inn.nis, PHt, S_inv
 
     def correct(self, x: State, P: np.ndarray, inn: Innovation, gate: float | None = None,
                 recover: bool = False) -> tuple[State, np.ndarray, bool, float]:

@@ -109,6 +109,11 @@ class DelayCompensatedFilter:
         return bool(self.nodes)
 
     @property
+    def newest_t(self) -> float:
+        """Time of the newest IMU sample (which may lie after the newest node)."""
+        return self._last[0]
+
+    @property
     def newest(self) -> Node:
         """The newest node, brought up to date."""
         self._refresh(len(self.nodes) - 1)

@@ -9,12 +9,15 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from estimator import Estimator, EstimatorConfig
+from estimator import AdaptationConfig, Estimator, EstimatorConfig
 from estimator import synthetic as syn
 from estimator.measurements import GnssFix, ImuSample, NavState
 
 SPEC = syn.SyntheticSpec(duration=8.0, gnss_latency=0.4, mag_latency=0.15, gnss_velocity_sigma=0.05, seed=3)
-CONFIG = EstimatorConfig(gnss_latency_s=0.4, mag_latency_s=0.15, attitude_interval_s=0.05)
+# Online adaptation reacts to the order in which fixes arrive, so the equivalence of delayed
+# and in-order fusion is a property of the filter with the noise held fixed.
+CONFIG = EstimatorConfig(gnss_latency_s=0.4, mag_latency_s=0.15, attitude_interval_s=0.05,
+                         adaptation=AdaptationConfig(enabled=False, measure_imu_noise=False))
 
 
 @pytest.fixture(scope="module")
