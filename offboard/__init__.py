@@ -4,15 +4,16 @@ from .trajectory import FlatOutputs, PositionTable, Reference, Trajectory
 
 __all__ = ["GRAVITY", "VehicleParams", "allocation_matrix", "rotor_positions", "FlatOutputs", "PositionTable", "Reference", "Trajectory"]
 from .disturbance import DisturbanceConfig, DisturbanceEstimator
-from .mpc import MpcConfig, MpcController, mpc_benchmark
+from .mpc import MpcConfig, MpcController, Prediction, mpc_benchmark
 from .sampler import ReferenceSampler
 
-__all__ += ["DisturbanceConfig", "DisturbanceEstimator", "MpcConfig", "MpcController", "mpc_benchmark", "ReferenceSampler"]
-from .control import Controller, RateCommand
+__all__ += ["DisturbanceConfig", "DisturbanceEstimator", "MpcConfig", "MpcController", "Prediction", "mpc_benchmark", "ReferenceSampler"]
+from .control import Controller, RateCommand, WindowController
 from .geometric import GeometricConfig, GeometricController
+from .rate_model import RateFit, identify_rates
 from .thrust_model import ThrustModel
 
-__all__ += ["Controller", "RateCommand", "GeometricConfig", "GeometricController", "ThrustModel"]
+__all__ += ["Controller", "RateCommand", "WindowController", "GeometricConfig", "GeometricController", "RateFit", "identify_rates", "ThrustModel"]
 from .chain import ChainedTrajectory, climb_settle_fly
 from .csvtraj import SampledTrajectory, export_csv, load_csv
 from .flatness import reference_from_flat, twist_yaw

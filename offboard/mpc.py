@@ -1,16 +1,27 @@
 """Model-predictive trajectory tracking over the body-rate + collective-thrust model.
 
-Model (states x = [p (3) world ENU, v (3) world ENU, q (4) body -> world], inputs
-u = [c mass-normalised collective thrust (m/s², body +z), ω (3) body FLU rad/s], parameter
-d = [a_ext (3) world m/s², k thrust scale]):
+Model (states x = [p (3) world ENU, v (3) world ENU, q (4) body -> world] and, with a rate
+model, ω (3) the body rate the FC flies; inputs u = [c mass-normalised collective thrust
+(m/s², body +z), ω_cmd (3) commanded body FLU rad/s]; parameter d = [a_ext (3) world m/s²,
+k thrust scale]):
 
     ṗ = v,   v̇ = k c R(q) e_z − g e_z − R diag(drag) Rᵀ v + a_ext,   q̇ = ½ q ⊗ [0, ω]
 
-discretised by one RK4 step per shooting interval. The optimal control problem is a
-multiple-shooting least-squares problem: position, velocity and attitude error (vector part
-of ``q_ref* ⊗ q``, body frame of the reference) at every node, thrust and rate deviation from
-the flatness feed-forward on every interval, input bounds from the vehicle with a planning
-margin on thrust, the measured state as the fixed first node.
+with ω = ω_cmd (the FC flies the commanded rate at once, ``rate_time_constant`` zero) or
+ω̇ = (ω_cmd − ω) / τ per axis (a rate loop that lags, as PX4's does: see
+``offboard.rate_model``); the measured body rate is then the first node's ω. Discretised by
+RK4 per shooting interval. The optimal control problem is a multiple-shooting
+least-squares problem: position, velocity and attitude error (vector part of
+``q_ref* ⊗ q``, body frame of the reference) and the rate state's error at every node,
+thrust and commanded-rate deviation from the flatness feed-forward on every interval (for a
+lagging FC the feed-forward command is ``ω_ref + τ ω̇_ref``), input bounds from the vehicle
+with a planning margin on thrust, the measured state as the fixed first node. Weights are
+parameters of the problem, not constants in it, so one compiled problem serves every tuning.
+
+Interface (agilicious' ``getCommand(state, setpoints)``): ``command(state, reference,
+disturbance)`` takes the reference window on the ``reference_grid`` (the Pilot owns the
+sampler, the disturbance observer and the fallback); ``update(t, state, trajectory)`` is the
+stand-alone form for use without a Pilot (own sampler, nominal model).
 
 Solver: sequential quadratic programming with the Gauss-Newton Hessian JᵀJ of the residuals
 (always positive semi-definite, so the QPs are convex without any regularisation), each QP
@@ -21,10 +32,13 @@ solution converged when the vehicle is at its thrust limit with a model error, w
 iteration has been seen to diverge; the thrust margin and the online disturbance / thrust
 scale estimate (``offboard.disturbance``) remove that model error in the first place. A
 merit line search damps the steps a noisy estimate far from the plan would otherwise
-overshoot with. IPOPT on the same problem is kept as the measured baseline (``mpc_benchmark``).
+overshoot with. The problem's functions are compiled to C and cached (``offboard.codegen``)
+when a C compiler is present. IPOPT on the same problem is kept as the measured baseline
+(``mpc_benchmark``).
 """
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass, field, replace
 
@@ -34,26 +48,31 @@ import numpy as np
 from estimator import NavState
 from estimator import quaternion as quat
 
+from .codegen import compiled_library
 from .control import RateCommand
-from .disturbance import DisturbanceConfig, DisturbanceEstimator
+from .disturbance import DisturbanceConfig
 from .model import VehicleParams
 from .sampler import ReferenceSampler
 from .trajectory import Reference, Trajectory
 
-NX = 10  # p, v, q
-NU = 4  # c, ω
+log = logging.getLogger(__name__)
+
+NX = 10  # p, v, q (13 with the rate state ω)
+NU = 4  # c, ω_cmd
 ND = 4  # a_ext, thrust scale
 SOLVERS = ("sqp_hpipm", "sqp_qrqp", "sqp_osqp", "ipopt")
 NOMINAL_DISTURBANCE = np.array([0.0, 0.0, 0.0, 1.0])
+COMPILE = ("auto", "off")
 
 
 @dataclass(frozen=True)
 class MpcConfig:
-    """Horizon, weights, bounds and solver of the MPC.
+    """Horizon, weights, bounds, FC rate model and solver of the MPC.
 
     Weights are on squared errors: position (m), velocity (m/s), attitude as the vector part
     of the error quaternion (≈ half the angle, rad) in the reference body frame (x, y tilt,
-    z yaw), thrust (m/s²) and body rates (rad/s).
+    z yaw), thrust (m/s²) and body rates (rad/s; commanded, and with a rate model also the
+    flown rate's deviation from the reference).
     """
 
     horizon: int = field(default=20, metadata={"range": (2, 100)})
@@ -87,13 +106,39 @@ class MpcConfig:
     # solution stopped after max_iter may carry (up to ~0.3 recovering from 1.4 m and 50°
     # off) but a broken solve: the plan is rejected.
     max_gap: float = field(default=1.0, metadata={"range": (1e-9, 10.0)})
-    # Attitude gain of the fallback command used when no usable plan exists.
-    fallback_attitude_gain: float = field(default=8.0, metadata={"range": (0.0, 100.0), "unit": "1/s"})
+    # The FC's body-rate response: first-order time constant per axis (roll, pitch, yaw),
+    # ``companion identify-rates`` fits it. All zero: the commanded rate is flown at once
+    # (this project's simulated FC); config/fc_px4.toml has PX4 SITL + SIH's.
+    rate_time_constant: tuple[float, float, float] = field(default=(0.0, 0.0, 0.0), metadata={"range": (0.0, 2.0), "unit": "s"})
+    # "auto": compile the problem's functions to C when a C compiler is present (cached in
+    # the user cache directory, see offboard.codegen); "off": always interpreted.
+    compile: str = field(default="auto", metadata={"choices": COMPILE})
     # Per-update figures kept (``solve_ms``, ``cpu_ms``, ``iterations``): the newest this many
     # at least, twice as many at most. A service runs for hours at 100 Hz: one entry per tick
     # forever grew each float list by 11.5 MB an hour. 10000 = the last 100 s at 100 Hz.
     timing_window: int = field(default=10000, metadata={"range": (10, 10_000_000)})
+    # The disturbance / thrust-scale observer the Pilot runs for this controller.
     disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
+
+    @property
+    def rate_model(self) -> bool:
+        """True when the model carries the FC's rate response (all time constants > 0)."""
+        return any(tau > 0.0 for tau in self.rate_time_constant)
+
+    def __post_init__(self) -> None:
+        if self.rate_model and min(self.rate_time_constant) < 0.005:
+            raise ValueError(f"rate_time_constant must be all 0 (no rate model) or all >= 0.005 s, "
+                             f"got {list(self.rate_time_constant)}")
+
+
+@dataclass(frozen=True, slots=True)
+class Prediction:
+    """The plan of the last successful solve: node times ``t`` (N+1,) on the trajectory's
+    clock, states (N+1, nx) ``[p, v, q(, ω)]`` and inputs (N, 4) ``[c, ω_cmd]``."""
+
+    t: np.ndarray
+    states: np.ndarray
+    inputs: np.ndarray
 
 
 def _qmul(p: ca.SX, q: ca.SX) -> ca.SX:
@@ -113,9 +158,16 @@ def _body_axes(q: ca.SX) -> tuple[ca.SX, ca.SX]:
     return r_y, r_z
 
 
-def model_step_function(params: VehicleParams) -> ca.Function:
-    """``step(x (10), u (4), d (4), h) -> x⁺ (10)``: one RK4 step of length h (s) of the MPC model."""
-    x = ca.SX.sym("x", NX)
+def model_step_function(params: VehicleParams, rate_time_constant: tuple[float, float, float] = (0.0, 0.0, 0.0),
+                        substeps: int = 1) -> ca.Function:
+    """``step(x (nx), u (4), d (4), h) -> x⁺ (nx)``: ``substeps`` RK4 steps over a length h (s)
+    of the MPC model; nx = 10, or 13 with the rate state when ``rate_time_constant`` is
+    positive. RK4 over a step much longer than a rate time constant is neither accurate nor
+    stable: see ``substeps_for``."""
+    tau = np.asarray(rate_time_constant, dtype=float)
+    lag = bool(np.any(tau > 0.0))
+    nx = NX + 3 if lag else NX
+    x = ca.SX.sym("x", nx)
     u = ca.SX.sym("u", NU)
     d = ca.SX.sym("d", ND)
     h = ca.SX.sym("h")
@@ -123,18 +175,34 @@ def model_step_function(params: VehicleParams) -> ca.Function:
 
     def f(x: ca.SX) -> ca.SX:
         v, q = x[3:6], x[6:10]
+        omega = x[10:13] if lag else u[1:]
         r_y, r_z = _body_axes(q)
         # R diag(d) Rᵀ v = Σ dᵢ rᵢ (rᵢ·v), and Σ rᵢ rᵢᵀ = I removes the body x term: a
         # third of the operations of the matrix form, and with dx = dy the r_y term vanishes.
         drag = dx * v + (dy - dx) * r_y * ca.dot(r_y, v) + (dz - dx) * r_z * ca.dot(r_z, v)
         a = d[3] * u[0] * r_z - ca.vertcat(0, 0, params.gravity) - drag + d[:3]
-        return ca.vertcat(v, a, 0.5 * _qmul(q, ca.vertcat(0, u[1:])))
+        dq = 0.5 * _qmul(q, ca.vertcat(0, omega))
+        if not lag:
+            return ca.vertcat(v, a, dq)
+        return ca.vertcat(v, a, dq, (u[1:] - omega) / tau)
 
-    k1 = f(x)
-    k2 = f(x + 0.5 * h * k1)
-    k3 = f(x + 0.5 * h * k2)
-    k4 = f(x + h * k3)
-    return ca.Function("mpc_model_step", [x, u, d, h], [x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)], ["x", "u", "d", "h"], ["x_next"])
+    def rk4(x: ca.SX, h: ca.SX) -> ca.SX:
+        k1 = f(x)
+        k2 = f(x + 0.5 * h * k1)
+        k3 = f(x + 0.5 * h * k2)
+        k4 = f(x + h * k3)
+        return x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+    xn = x
+    for _ in range(substeps):
+        xn = rk4(xn, h / substeps)
+    return ca.Function("mpc_model_step", [x, u, d, h], [xn], ["x", "u", "d", "h"], ["x_next"])
+
+
+def substeps_for(h: float, rate_time_constant: tuple[float, float, float]) -> int:
+    """RK4 substeps that keep each no longer than the shortest rate time constant."""
+    taus = [tau for tau in rate_time_constant if tau > 0.0]
+    return max(1, int(np.ceil(h / min(taus) - 1e-9))) if taus else 1
 
 
 def summarize_ms(samples: list[float] | np.ndarray, prefix: str) -> dict[str, float]:
@@ -150,14 +218,15 @@ def summarize_ms(samples: list[float] | np.ndarray, prefix: str) -> dict[str, fl
 
 
 class MpcController:
-    """Implements ``offboard.control.Controller``.
+    """Implements ``offboard.control.WindowController`` (and ``Controller`` through ``update``).
 
-    ``solve_ms``: wall time of every ``update`` (sampling, estimation, solve, fallback) in ms;
-    ``cpu_ms``: the CPU time of this thread in it (what the solve costs, without the time
-    other processes held the core: on a loaded machine the two differ in the tail);
-    ``iterations``: SQP (or IPOPT) iterations per solve — each list the newest
-    ``config.timing_window`` entries at least and twice as many at most, oldest first;
-    ``failures``: updates that returned the fallback command (``ok=False``).
+    ``solve_ms``: wall time of every ``command`` in ms; ``cpu_ms``: the CPU time of this
+    thread in it (what the solve costs, without the time other processes held the core: on
+    a loaded machine the two differ in the tail); ``iterations``: SQP (or IPOPT) iterations
+    per solve — each list the newest ``config.timing_window`` entries at least and twice as
+    many at most, oldest first; ``failures``: commands returned with ``ok=False`` (the Pilot
+    flies its fallback then); ``prediction``: the plan of the last successful solve;
+    ``compiled``: the shared library the problem's functions run from, None if interpreted.
     """
 
     name = "mpc"
@@ -168,16 +237,18 @@ class MpcController:
         self.params = params
         self.config = config
         self.N = config.horizon
+        self.nx = NX + 3 if config.rate_model else NX
+        self._tau = np.asarray(config.rate_time_constant, dtype=float) if config.rate_model else np.zeros(3)
         c_lo, c_hi = params.thrust_min / params.mass, params.thrust_max / params.mass
         margin = config.thrust_margin * (c_hi - c_lo)
         self.thrust_bounds = (c_lo + margin, c_hi - margin)
         self.rate_bounds = np.asarray(params.body_rate_max, dtype=float)
-        self.step = model_step_function(params)
+        self.step = model_step_function(params, config.rate_time_constant, substeps_for(config.dt, config.rate_time_constant))
         self._rollout = self.step.mapaccum(self.N)
         self._offsets = np.arange(self.N + 1) * config.dt
-        self.disturbance = DisturbanceEstimator(params, config.disturbance)
+        self.compiled = None
         self._build_solver()
-        self._sampler: ReferenceSampler | None = None
+        self._standalone_sampler: ReferenceSampler | None = None
         self.solve_ms: list[float] = []
         self.cpu_ms: list[float] = []
         self.iterations: list[int] = []
@@ -185,31 +256,41 @@ class MpcController:
         self._forced_failures = 0
         self.reset()
 
+    @property
+    def reference_grid(self) -> tuple[int, float]:
+        """The window ``command`` takes: (intervals, spacing s) of a ``ReferenceSampler``,
+        a half-interval grid (even rows the nodes, odd rows the interval midpoints)."""
+        return 2 * self.N, 0.5 * self.config.dt
+
     # ------------------------------------------------------------------ construction
     def _x_index(self, k: int) -> slice:
-        return slice(k * (NX + NU), k * (NX + NU) + NX)
+        return slice(k * (self.nx + NU), k * (self.nx + NU) + self.nx)
 
     def _u_index(self, k: int) -> slice:
-        return slice(k * (NX + NU) + NX, (k + 1) * (NX + NU))
+        return slice(k * (self.nx + NU) + self.nx, (k + 1) * (self.nx + NU))
 
     def _build_solver(self) -> None:
-        cfg, N = self.config, self.N
-        self._nw = N * (NX + NU) + NX
+        cfg, N, nx = self.config, self.N, self.nx
+        self._nw = N * (nx + NU) + nx
         w = ca.SX.sym("w", self._nw)
-        # Parameters: reference states (N+1, 10), reference inputs (N, 4), disturbance (4).
-        p = ca.SX.sym("p", (N + 1) * NX + N * NU + ND)
-        x_ref = lambda k: p[k * NX:(k + 1) * NX]  # noqa: E731
-        u_ref = lambda k: p[(N + 1) * NX + k * NU:(N + 1) * NX + (k + 1) * NU]  # noqa: E731
-        d = p[-ND:]
+        # Parameters: reference states (N+1, nx), reference inputs (N, 4), disturbance (4),
+        # square roots of the stage weights (state errors nx - 1, inputs 4), the terminal
+        # scale's root.
+        p = ca.SX.sym("p", (N + 1) * nx + N * NU + ND + nx - 1 + NU + 1)
+        x_ref = lambda k: p[k * nx:(k + 1) * nx]  # noqa: E731
+        u_ref = lambda k: p[(N + 1) * nx + k * NU:(N + 1) * nx + (k + 1) * NU]  # noqa: E731
+        tail = (N + 1) * nx + N * NU
+        d = p[tail:tail + ND]
+        sqrt_x = p[tail + ND:tail + ND + nx - 1]
+        sqrt_u = p[tail + ND + nx - 1:tail + ND + nx - 1 + NU]
+        sqrt_terminal = p[-1]
 
-        sqrt_x = np.sqrt(np.concatenate([cfg.w_position, cfg.w_velocity, cfg.w_attitude]))
-        sqrt_u = np.sqrt(np.concatenate([[cfg.w_thrust], cfg.w_rates]))
         residuals, gaps = [], []
         for k in range(N + 1):
             xk, xr = w[self._x_index(k)], x_ref(k)
             e_q = _qmul(_qconj(xr[6:10]), xk[6:10])[1:]
-            scale = np.sqrt(cfg.terminal_scale) if k == N else 1.0
-            residuals.append(scale * sqrt_x * ca.vertcat(xk[:6] - xr[:6], e_q))
+            e = ca.vertcat(xk[:6] - xr[:6], e_q, xk[10:] - xr[10:])
+            residuals.append((sqrt_terminal if k == N else 1.0) * sqrt_x * e)
             if k < N:
                 uk = w[self._u_index(k)]
                 residuals.append(sqrt_u * (uk - u_ref(k)))
@@ -229,33 +310,35 @@ class MpcController:
             "nlp_hess_l", [w, p, sigma, lam_g], [sigma * (ca.triu(H) if cfg.solver == "ipopt" else H)],
             ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"],
         )
-        common = {"print_time": False, "error_on_fail": False, "hess_lag": hess, "oracle_options": {"cse": True}}
+        common = {"print_time": False, "error_on_fail": False}
         if cfg.solver == "ipopt":
             opts = {**common, "ipopt": {"print_level": 0, "sb": "yes", "tol": cfg.tol, "max_iter": 100}}
-            self._solver = ca.nlpsol("mpc", "ipopt", nlp, opts)
+            plugin = "ipopt"
         else:
             qp = cfg.solver.removeprefix("sqp_")
             qp_opts: dict = {"error_on_fail": False}
             if qp == "hpipm":
-                qp_opts.update(N=N, nx=[NX] * (N + 1), nu=[NU] * N + [0], ng=[0] * (N + 1),
+                qp_opts.update(N=N, nx=[nx] * (N + 1), nu=[NU] * N + [0], ng=[0] * (N + 1),
                                hpipm={"mode": "speed", "iter_max": 50, "warm_start": 0})
             elif qp == "qrqp":
                 qp_opts.update(print_iter=False, print_header=False)
             elif qp == "osqp":
                 qp_opts.update(osqp={"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6, "polish": True})
             opts = {
-                **common,
-                "qpsol": qp,
-                "qpsol_options": qp_opts,
-                "max_iter": cfg.max_iter,
-                "max_iter_ls": cfg.max_iter_ls,
-                "tol_pr": cfg.tol,
-                "tol_du": cfg.tol,
-                "print_header": False,
-                "print_iteration": False,
-                "print_status": False,
+                **common, "qpsol": qp, "qpsol_options": qp_opts, "max_iter": cfg.max_iter,
+                "max_iter_ls": cfg.max_iter_ls, "tol_pr": cfg.tol, "tol_du": cfg.tol,
+                "print_header": False, "print_iteration": False, "print_status": False,
             }
-            self._solver = ca.nlpsol("mpc", "sqpmethod", nlp, opts)
+            plugin = "sqpmethod"
+        self._solver = ca.nlpsol("mpc", plugin, nlp, {**opts, "hess_lag": hess, "oracle_options": {"cse": True}})
+        if cfg.compile == "auto":
+            name = f"agile_mpc_{cfg.solver}"
+            self.compiled = compiled_library(self._solver, name)
+            if self.compiled is not None:
+                lib = str(self.compiled)
+                self._solver = ca.nlpsol("mpc", plugin, lib, {**opts, "hess_lag": ca.external("nlp_hess_l", lib)})
+        else:
+            log.info("MPC: interpreted (compile = off)")
 
         self._u_lo = np.array([self.thrust_bounds[0], *(-self.rate_bounds)])
         self._u_hi = np.array([self.thrust_bounds[1], *self.rate_bounds])
@@ -265,7 +348,7 @@ class MpcController:
         """The solver evaluated in place on numpy arrays this object owns (a casadi
         FunctionBuffer): no conversion to and from casadi matrices on every tick, which
         was a sixth of the solve. Inputs are written through the views below."""
-        N, solver = self.N, self._solver
+        cfg, N, nx, solver = self.config, self.N, self.nx, self._solver
         self._args = {name: np.zeros(solver.nnz_in(i)) for i, name in enumerate(solver.name_in())}
         self._res = {name: np.zeros(solver.nnz_out(i)) for i, name in enumerate(solver.name_out())}
         self._buffer, self._evaluate = solver.buffer()
@@ -273,26 +356,30 @@ class MpcController:
             self._buffer.set_arg(i, memoryview(self._args[name]))
         for i, name in enumerate(solver.name_out()):
             self._buffer.set_res(i, memoryview(self._res[name]))
-        free = np.full(NX, np.inf)
+        free = np.full(nx, np.inf)
         # Bounds: the first node is fixed to the measured state (written per solve).
         self._args["lbx"][:] = np.concatenate([np.tile(np.concatenate([-free, self._u_lo]), N), -free])
         self._args["ubx"][:] = np.concatenate([np.tile(np.concatenate([free, self._u_hi]), N), free])
         w0, p = self._args["x0"], self._args["p"]
-        self._w0_stages = w0[:-NX].reshape(N, NX + NU)
-        self._w0_last = w0[-NX:]
-        self._p_x = p[:(N + 1) * NX].reshape(N + 1, NX)
-        self._p_u = p[(N + 1) * NX:-ND].reshape(N, NU)
-        self._p_d = p[-ND:]
-        self._w_stages = self._res["x"][:-NX].reshape(N, NX + NU)
+        self._w0_stages = w0[:-nx].reshape(N, nx + NU)
+        self._w0_last = w0[-nx:]
+        tail = (N + 1) * nx + N * NU
+        self._p_x = p[:(N + 1) * nx].reshape(N + 1, nx)
+        self._p_u = p[(N + 1) * nx:tail].reshape(N, NU)
+        self._p_d = p[tail:tail + ND]
+        # The weights are parameters: written once here.
+        state_w = np.concatenate([cfg.w_position, cfg.w_velocity, cfg.w_attitude, cfg.w_rates if self.nx > NX else []])
+        p[tail + ND:tail + ND + nx - 1] = np.sqrt(state_w)
+        p[tail + ND + nx - 1:-1] = np.sqrt(np.concatenate([[cfg.w_thrust], cfg.w_rates]))
+        p[-1] = np.sqrt(cfg.terminal_scale)
+        self._w_stages = self._res["x"][:-nx].reshape(N, nx + NU)
 
     # ------------------------------------------------------------------ protocol
     def reset(self) -> None:
-        """Forget the warm start, the disturbance estimate and the last command."""
+        """Forget the warm start and the last plan."""
         self._plan_t: float | None = None
-        self._plan_x: np.ndarray | None = None  # (N+1, 10)
+        self._plan_x: np.ndarray | None = None  # (N+1, nx)
         self._plan_u: np.ndarray | None = None  # (N, 4)
-        self._last_thrust: float | None = None
-        self.disturbance.reset()
 
     def fail_next(self, count: int = 1) -> None:
         """Treat the next ``count`` solves as failed (fault injection, ``--fault solver_failure``)."""
@@ -302,30 +389,41 @@ class MpcController:
     def last_solve_ms(self) -> float:
         return self.solve_ms[-1] if self.solve_ms else float("nan")
 
-    def update(self, t: float, state: NavState, trajectory: Trajectory) -> RateCommand:
-        """Command for time ``t``: the first interval's thrust and rates of the plan, the
-        reference angular acceleration as feed-forward; the fallback with ``ok=False`` when
-        the solver fails."""
+    @property
+    def prediction(self) -> Prediction | None:
+        """The predicted horizon of the last successful solve (copies), None before one."""
+        if self._plan_t is None:
+            return None
+        return Prediction(t=self._plan_t + self._offsets, states=self._plan_x.copy(), inputs=self._plan_u.copy())
+
+    def command(self, state: NavState, reference: Reference, disturbance: np.ndarray = NOMINAL_DISTURBANCE) -> RateCommand:
+        """Command for the reference window ``reference`` (on ``reference_grid``, its first row
+        at the time the state is valid) from ``state`` with the model disturbance
+        ``[a_ext (3), k]``: the first interval's thrust and rates of the plan, the reference
+        angular acceleration as feed-forward; ``ok=False`` (and the reference input) when
+        the state is not finite or the solver fails."""
         start, cpu_start = time.perf_counter(), time.thread_time()
-        if self._sampler is None or self._sampler.trajectory is not trajectory:
-            # Half-interval grid: even rows are the nodes, odd rows the interval midpoints.
-            self._sampler = ReferenceSampler(trajectory, 2 * self.N, 0.5 * self.config.dt, self.params.rotor_drag)
-        ref = self._sampler.window(t)
-        finite = bool(np.all(np.isfinite(state.p)) and np.all(np.isfinite(state.v)) and np.all(np.isfinite(state.q)))
-        if finite:
-            self.disturbance.update(state, self._last_thrust)
+        finite = bool(np.all(np.isfinite(state.p)) and np.all(np.isfinite(state.v)) and np.all(np.isfinite(state.q))
+                      and np.all(np.isfinite(state.omega)))
         u0 = None
         if finite and self._forced_failures == 0:
-            u0 = self._solve(t, state, ref)
+            u0 = self._solve(float(reference.t[0]), state, reference, np.asarray(disturbance, dtype=float))
         self._forced_failures = max(0, self._forced_failures - 1)
         ok = u0 is not None
         if not ok:
             self.failures += 1
-            u0 = self._fallback(t, state if finite else None, ref)
-        self._last_thrust = float(u0[0])
+            u0 = np.clip(np.concatenate([[reference.thrust[0]], reference.omega[0]]), self._u_lo, self._u_hi)
         self._keep(self.solve_ms, 1e3 * (time.perf_counter() - start))
         self._keep(self.cpu_ms, 1e3 * (time.thread_time() - cpu_start))
-        return RateCommand(t=t, body_rates=u0[1:].copy(), thrust=float(u0[0]), angular_accel=ref.omega_dot[0].copy(), ok=ok)
+        return RateCommand(t=float(reference.t[0]), body_rates=u0[1:].copy(), thrust=float(u0[0]),
+                           angular_accel=reference.omega_dot[0].copy(), ok=ok)
+
+    def update(self, t: float, state: NavState, trajectory: Trajectory) -> RateCommand:
+        """Stand-alone use without a Pilot (``Controller``): samples ``trajectory`` itself and
+        plans on the nominal model (no disturbance estimate)."""
+        if self._standalone_sampler is None or self._standalone_sampler.trajectory is not trajectory:
+            self._standalone_sampler = ReferenceSampler(trajectory, *self.reference_grid, self.params.rotor_drag)
+        return self.command(state, self._standalone_sampler.window(t))
 
     # ------------------------------------------------------------------ internals
     def _keep(self, samples: list, value: float) -> None:
@@ -337,10 +435,12 @@ class MpcController:
             del samples[:-window]
 
     def _x0(self, state: NavState, q_ref0: np.ndarray) -> np.ndarray:
-        """Measured state with its quaternion in the reference's hemisphere (same rotation)."""
+        """Measured state with its quaternion in the reference's hemisphere (same rotation),
+        and the measured body rate when the model carries it."""
         q = quat.normalize(state.q)
         q = q if q @ q_ref0 >= 0.0 else -q
-        return np.concatenate([state.p, state.v, q])
+        parts = [state.p, state.v, q] + ([state.omega] if self.nx > NX else [])
+        return np.concatenate(parts)
 
     def _shifted_plan(self, t: float) -> tuple[np.ndarray, np.ndarray] | None:
         """The previous plan evaluated on the new node grid (states linear, inputs held)."""
@@ -355,7 +455,7 @@ class MpcController:
         x = (1.0 - frac) * self._plan_x[i] + frac * self._plan_x[i + 1]
         return x, self._plan_u[i[:-1]]
 
-    def _solve(self, t: float, state: NavState, ref: Reference) -> np.ndarray | None:
+    def _solve(self, t: float, state: NavState, ref: Reference, disturbance: np.ndarray) -> np.ndarray | None:
         N = self.N
         x0 = self._x0(state, ref.q[0])
         # Parameters, written into the solver's input buffer: the reference at the nodes
@@ -366,12 +466,15 @@ class MpcController:
         x_ref[:, 0:3] = ref.p[::2]
         x_ref[:, 3:6] = ref.v[::2]
         x_ref[:, 6:10] = ref.q[::2]
+        if self.nx > NX:
+            x_ref[:, 10:13] = ref.omega[::2]
         d = self._p_d
-        d[:] = self.disturbance.parameter
+        d[:] = disturbance
         u_ref = self._p_u
-        # Thrust the vehicle needs is the reference's over the estimated thrust scale.
+        # Thrust the vehicle needs is the reference's over the estimated thrust scale; the
+        # rate to command leads the rate wanted by the FC's lag (τ ω̇, zero without a model).
         u_ref[:, 0] = ref.thrust[1::2] / d[3]
-        u_ref[:, 1:] = ref.omega[1::2]
+        u_ref[:, 1:] = ref.omega[1::2] + self._tau * ref.omega_dot[1::2]
 
         shifted = self._shifted_plan(t)
         if shifted is None:
@@ -383,15 +486,16 @@ class MpcController:
             x_guess, u_guess = shifted
             # The plan and the state may sit in opposite quaternion hemispheres; the model
             # is linear in q, so the negated plan is the same plan.
-            if x_guess[0, 6:] @ x0[6:] < 0.0:
-                x_guess[:, 6:] *= -1.0
+            if x_guess[0, 6:10] @ x0[6:10] < 0.0:
+                x_guess[:, 6:10] *= -1.0
+        nx = self.nx
         stages = self._w0_stages
-        stages[:, :NX] = x_guess[:N]
-        stages[0, :NX] = x0
-        np.clip(u_guess, self._u_lo, self._u_hi, out=stages[:, NX:])
+        stages[:, :nx] = x_guess[:N]
+        stages[0, :nx] = x0
+        np.clip(u_guess, self._u_lo, self._u_hi, out=stages[:, nx:])
         self._w0_last[:] = x_guess[N]
-        self._args["lbx"][:NX] = x0
-        self._args["ubx"][:NX] = x0
+        self._args["lbx"][:nx] = x0
+        self._args["ubx"][:nx] = x0
 
         try:
             self._evaluate()
@@ -405,42 +509,31 @@ class MpcController:
         if not (usable and np.all(np.isfinite(w)) and gap <= self.config.max_gap):
             return None
         self._plan_t = t
-        self._plan_x = np.vstack([self._w_stages[:, :NX], w[-NX:]])
-        self._plan_u = self._w_stages[:, NX:].copy()
+        self._plan_x = np.vstack([self._w_stages[:, :nx], w[-nx:]])
+        self._plan_u = self._w_stages[:, nx:].copy()
         # The plan holds u0 over a whole interval, but it is applied only until the next
         # tick: apply its feedback part on top of the instantaneous feed-forward. On the
         # reference this is the reference input itself, not the interval's best constant,
         # which would leave a steady error (7 mm on a 5 m/s circle).
-        u_now = np.concatenate([[ref.thrust[0] / d[3]], ref.omega[0]])
+        u_now = np.concatenate([[ref.thrust[0] / d[3]], ref.omega[0] + self._tau * ref.omega_dot[0]])
         return np.clip(self._plan_u[0] - u_ref[0] + u_now, self._u_lo, self._u_hi)
-
-    def _fallback(self, t: float, state: NavState | None, ref: Reference) -> np.ndarray:
-        """Best safe input (4,) without a fresh solution: the previous plan at this time while
-        it lasts, else the reference thrust with rates steering the attitude to the reference."""
-        shifted = self._shifted_plan(t)
-        if shifted is not None:
-            return shifted[1][0].copy()
-        rates = ref.omega[0].copy()
-        if state is not None:
-            # Body-frame rotation from the current to the reference attitude (shortest way).
-            q_err = quat.normalize(quat.multiply(quat.conjugate(quat.normalize(state.q)), ref.q[0]))
-            rates += self.config.fallback_attitude_gain * 2.0 * q_err[1:]
-        return np.clip(np.concatenate([[ref.thrust[0]], rates]), self._u_lo, self._u_hi)
 
 
 def _model_loop(controller: MpcController, trajectory: Trajectory, seconds: float, period: float) -> np.ndarray:
     """Fly ``controller`` on its own nominal model at ``1 / period`` Hz from a slightly
     perturbed start; returns the position error norm (m) at every tick."""
+    sampler = ReferenceSampler(trajectory, *controller.reference_grid, controller.params.rotor_drag)
     ref = trajectory.sample(0.0)
     q0 = quat.multiply(ref.q[0], quat.exp(np.array([0.0, 0.0, np.radians(5.0)])))
-    x = np.concatenate([ref.p[0] + [0.10, -0.10, 0.05], ref.v[0] + [0.2, 0.0, 0.0], q0])
+    x = np.concatenate([ref.p[0] + [0.10, -0.10, 0.05], ref.v[0] + [0.2, 0.0, 0.0], q0, np.zeros(controller.nx - NX)])
     errors = []
     for i in range(int(round(seconds / period))):
         t = i * period
-        cmd = controller.update(t, NavState(t=t, p=x[:3], v=x[3:6], q=x[6:]), trajectory)
+        omega = x[10:13] if controller.nx > NX else np.zeros(3)
+        cmd = controller.command(NavState(t=t, p=x[:3], v=x[3:6], q=x[6:10], omega=omega), sampler.window(t))
         u = np.concatenate([[cmd.thrust], cmd.body_rates])
         x = np.asarray(controller.step(x, u, NOMINAL_DISTURBANCE, period)).ravel()
-        x[6:] = quat.normalize(x[6:])
+        x[6:10] = quat.normalize(x[6:10])
         errors.append(np.linalg.norm(x[:3] - trajectory.sample(t + period).p[0]))
     return np.asarray(errors)
 
@@ -454,11 +547,13 @@ def mpc_benchmark(
 ) -> dict[str, float]:
     """Solve-time benchmark of the configured MPC and of IPOPT on the same problem.
 
-    Each controller flies ``trajectory`` (``companion bench``: race mode 3) on the MPC's own model for ``seconds`` (default: the whole lap) at the control
-    rate, so every solve is warm-started as in flight. Returns ``mpc_solve_ms_{median,p99,
-    max}``, ``ipopt_solve_ms_{median,p99,max}`` (whole ``update`` calls, ms, wall), the same
-    in CPU time of the solving thread as ``{mpc,ipopt}_cpu_solve_ms_*``, the failure
-    counts ``mpc_failures``/``ipopt_failures`` and the model-loop tracking error
+    Each controller flies ``trajectory`` (``companion bench``: race mode 3) on the MPC's own
+    model for ``seconds`` (default: the whole lap) at the control rate, so every solve is
+    warm-started as in flight. Returns ``mpc_solve_ms_{median,p99,max}``,
+    ``ipopt_solve_ms_{median,p99,max}`` (whole ``command`` calls, ms, wall), the same in CPU
+    time of the solving thread as ``{mpc,ipopt}_cpu_solve_ms_*``, ``ipopt_over_mpc`` (median
+    wall ratio), the failure counts ``mpc_failures``/``ipopt_failures``, ``mpc_compiled``
+    (1 when the MPC ran compiled C) and the model-loop tracking error
     ``{mpc,ipopt}_model_loop_position3d_rmse_m`` (a sanity check, not the flight result).
     """
     seconds = trajectory.duration if seconds is None else seconds
@@ -472,4 +567,6 @@ def mpc_benchmark(
         out.update(summarize_ms(controller.cpu_ms, f"{prefix}_cpu"))
         out[f"{prefix}_failures"] = controller.failures
         out[f"{prefix}_model_loop_position3d_rmse_m"] = float(np.sqrt(np.mean(errors**2)))
+        out[f"{prefix}_compiled"] = int(controller.compiled is not None)
+    out["ipopt_over_mpc"] = out["ipopt_solve_ms_median"] / out["mpc_solve_ms_median"]
     return out

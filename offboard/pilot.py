@@ -4,6 +4,12 @@ Measurements go in (``add``, forwarded to the estimator), a ``PilotCommand`` com
 body rates, the FC's normalised thrust and the angular-acceleration feed-forward. The
 service and the lockstep experiments drive the same object.
 
+For a ``WindowController`` (the MPC) the Pilot owns what sits around the solver: the
+reference sampler on the controller's grid (built once per trajectory; ``prepare`` builds it
+before the first tick), the disturbance / thrust-scale observer — fed the thrust that was
+actually flown, the fallback's included, since that is what moved the vehicle — and the one
+fallback.
+
 A tick whose controller fails (``RateCommand.ok`` is False, or it raises) or overruns its
 budget is flown on the geometric baseline tracking the same reference instead: it costs
 well under a millisecond, needs no solver and is stable wherever the reference is
@@ -19,9 +25,11 @@ import numpy as np
 
 from estimator import NavState
 
-from .control import Controller, RateCommand
+from .control import Controller, RateCommand, WindowController
+from .disturbance import DisturbanceConfig, DisturbanceEstimator
 from .geometric import GeometricConfig, GeometricController
 from .model import VehicleParams
+from .sampler import ReferenceSampler
 from .thrust_model import ThrustModel
 from .trajectory import Trajectory
 
@@ -49,10 +57,12 @@ class PilotCommand:
 
 
 class Pilot:
-    """Owns the estimator (may be None for truth-state experiments), the controller and its
-    geometric fallback."""
+    """Owns the estimator (may be None for truth-state experiments), the controller, its
+    geometric fallback and, for a ``WindowController``, the reference sampler and the
+    disturbance observer (``disturbance``; its settings are the controller's
+    ``config.disturbance`` when it has one)."""
 
-    def __init__(self, controller: Controller, params: VehicleParams, thrust_model: ThrustModel,
+    def __init__(self, controller: Controller | WindowController, params: VehicleParams, thrust_model: ThrustModel,
                  estimator=None, config: PilotConfig = PilotConfig()):
         self.controller = controller
         self.estimator = estimator
@@ -62,10 +72,18 @@ class Pilot:
         self._fallback = GeometricController(params, config.fallback)
         self.counters = {"ticks": 0, "solver_failure": 0, "solver_error": 0, "overrun": 0}
         self._on_fallback = False
+        self._windowed = hasattr(controller, "command") and hasattr(controller, "reference_grid")
+        observer = getattr(getattr(controller, "config", None), "disturbance", DisturbanceConfig())
+        self.disturbance = DisturbanceEstimator(params, observer) if self._windowed else None
+        self._sampler: ReferenceSampler | None = None
+        self._flown_thrust: float | None = None
 
     def reset(self) -> None:
         self.controller.reset()
         self._fallback.reset()
+        if self.disturbance is not None:
+            self.disturbance.reset()
+        self._flown_thrust = None
 
     def add(self, sample) -> str | None:
         """A measurement for the estimator (``Estimator.add``)."""
@@ -74,13 +92,19 @@ class Pilot:
     def estimate(self, t: float) -> NavState | None:
         return None if self.estimator is None else self.estimator.state_at(t)
 
+    def prepare(self, trajectory: Trajectory) -> None:
+        """Build what flying ``trajectory`` needs (the reference table, ~0.1 s for a lap)
+        now, outside any control tick; ``command`` builds it on first use otherwise."""
+        if self._windowed and (self._sampler is None or self._sampler.trajectory is not trajectory):
+            self._sampler = ReferenceSampler(trajectory, *self.controller.reference_grid, self.params.rotor_drag)
+
     def command(self, t: float, tau: float, state: NavState, trajectory: Trajectory) -> PilotCommand:
         """Command for process time ``t`` at trajectory time ``tau`` from ``state``."""
         self.counters["ticks"] += 1
         w0 = time.perf_counter()
         reason = None
         try:
-            cmd = self.controller.update(tau, state, trajectory)
+            cmd = self._controller_command(tau, state, trajectory)
         except (ArithmeticError, RuntimeError, ValueError):
             cmd, reason = None, "solver_error"
         solve_ms = getattr(self.controller, "last_solve_ms", (time.perf_counter() - w0) * 1e3)
@@ -98,7 +122,18 @@ class Pilot:
             self._on_fallback = True
         return self._to_fc(t, self._fallback.update(tau, state, trajectory), "fallback", solve_ms)
 
+    def _controller_command(self, tau: float, state: NavState, trajectory: Trajectory) -> RateCommand:
+        if not self._windowed:
+            return self.controller.update(tau, state, trajectory)
+        self.prepare(trajectory)
+        if np.all(np.isfinite(state.v)) and np.all(np.isfinite(state.q)):
+            self.disturbance.update(state, self._flown_thrust)
+        return self.controller.command(state, self._sampler.window(tau), self.disturbance.parameter)
+
     def _to_fc(self, t: float, cmd: RateCommand, source: str, solve_ms: float) -> PilotCommand:
         u = float(self.thrust_model.normalized(cmd.thrust * self.params.mass))
+        # What the FC is asked to produce, saturation included, is what the observer must
+        # explain the next state change with.
+        self._flown_thrust = float(self.thrust_model.thrust(u)) / self.params.mass
         return PilotCommand(t=t, body_rates=cmd.body_rates, thrust_normalized=u, angular_accel=cmd.angular_accel,
                             thrust=cmd.thrust, source=source, solve_ms=solve_ms)

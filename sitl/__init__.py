@@ -8,7 +8,7 @@ from .faults import FAULT_KINDS, Fault, FaultConfig, FaultInjector, fault_metric
 from .sensors import (
     AttitudeConfig, AttitudeSensor, GnssConfig, GnssSensor, ImuConfig, ImuSensor, MagConfig, MagSensor,
 )
-from .scenarios import calibration_dance, heading_errors, thrust_identification_flight
+from .scenarios import calibration_dance, heading_errors, rate_identification_flight, thrust_identification_flight
 from .vehicle import SimConfig, SimVehicle, TruthState, hover_throttle, lockstep_speed
 from .world import GroundConfig, World
 from .virtual import DeviceFault, VirtualVehicle, VirtualVehicleConfig, add_vehicle_arguments, config_from_args, run_vehicle
@@ -19,7 +19,7 @@ __all__ = [
     "FAULT_KINDS", "Fault", "FaultConfig", "FaultInjector", "fault_metrics", "parse_fault",
     "AttitudeConfig", "AttitudeSensor", "GnssConfig", "GnssSensor", "ImuConfig", "ImuSensor",
     "MagConfig", "MagSensor",
-    "calibration_dance", "heading_errors", "thrust_identification_flight",
+    "calibration_dance", "heading_errors", "rate_identification_flight", "thrust_identification_flight",
     "SimConfig", "SimVehicle", "TruthState", "hover_throttle", "lockstep_speed",
     "GroundConfig", "World",
     "DeviceFault", "VirtualVehicle", "VirtualVehicleConfig", "add_vehicle_arguments", "config_from_args",

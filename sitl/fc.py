@@ -60,9 +60,10 @@ N_SETPOINT = 8
 # FC state vector layout.
 # Integrator (3), filtered gyro derivative (3), previous gyro (3), mixer saturation (3),
 # vertical-velocity integrator, "previous gyro valid" flag, filtered rate (3), the two
-# biquads' delay elements (3 axes x 2 each: rate filter, derivative filter).
-_I, _DF, _GPREV, _SAT, _VZ_INT, _HAS_PREV, _RF, _RATE_Z, _D_Z = 0, 3, 6, 9, 12, 13, 14, 17, 23
-N_FC_STATE = 29
+# biquads' delay elements (3 axes x 2 each: rate filter, derivative filter), the lagged
+# rate setpoint (3) of the rate-lag profile.
+_I, _DF, _GPREV, _SAT, _VZ_INT, _HAS_PREV, _RF, _RATE_Z, _D_Z, _SP_LAG = 0, 3, 6, 9, 12, 13, 14, 17, 23, 29
+N_FC_STATE = 32
 
 # FC parameter vector layout.
 _KP, _KI, _KD, _ILIM = 0, 3, 6, 9
@@ -70,7 +71,9 @@ _KP, _KI, _KD, _ILIM = 0, 3, 6, 9
 _J, _RATE_MAX = 23, 26
 # Biquad coefficients [b0, b1, b2, a1, a2] of the rate and the derivative low-pass.
 _RATE_LPF, _D_LPF = 29, 34
-N_FC_PARAMS = 39
+# Per-tick smoothing factor 1 - exp(-dt / tau) of the rate-setpoint lag (3), 1: no lag.
+_LAG_ALPHA = 39
+N_FC_PARAMS = 42
 
 
 def butterworth2(sample_hz: float, cutoff_hz: float) -> np.ndarray:
@@ -110,6 +113,12 @@ class FcConfig:
     vz_i: float = field(default=2.0, metadata={"range": (0.0, 100.0), "unit": "1/s^2"})
     vz_i_limit: float = field(default=4.0, metadata={"range": (0.0, 30.0), "unit": "m/s^2"})
     thrust_curve: float = field(default=0.0, metadata={"range": (0.0, 0.99), "unit": ""})
+    # Rate-lag profile: the rate setpoint passes a first-order lag with these time constants
+    # (roll, pitch, yaw) before the rate loop, which then tracks the lagged setpoint with its
+    # derivative as feed-forward (the companion's angular-acceleration feed-forward is not
+    # used, as PX4 gets none over SET_ATTITUDE_TARGET). 0 on all axes: no lag, this FC's own
+    # fast loop. ``config/fc_px4.toml`` sets the lag measured on PX4 SITL + SIH.
+    rate_lag: tuple[float, float, float] = field(default=(0.0, 0.0, 0.0), metadata={"range": (0.0, 2.0), "unit": "s"})
 
     def __post_init__(self) -> None:
         for name in ("gyro_cutoff_hz", "d_cutoff_hz"):
@@ -140,6 +149,8 @@ def fc_parameters(config: FcConfig, vehicle: VehicleParams) -> np.ndarray:
     prm[_G] = vehicle.gravity
     prm[_J : _J + 3] = vehicle.inertia
     prm[_RATE_MAX : _RATE_MAX + 3] = vehicle.body_rate_max
+    tau = np.asarray(config.rate_lag, dtype=float)
+    prm[_LAG_ALPHA : _LAG_ALPHA + 3] = np.where(tau > 0.0, -np.expm1(-dt / np.maximum(tau, 1e-12)), 1.0)
     return prm
 
 
@@ -248,6 +259,7 @@ def _read_gyro(fs: np.ndarray, prm: np.ndarray, gyro: np.ndarray) -> None:
 @numba.njit(cache=True)
 def _reset(fs: np.ndarray) -> None:
     fs[_I : _I + 3] = 0.0
+    fs[_SP_LAG : _SP_LAG + 3] = 0.0
     fs[_SAT : _SAT + 3] = 0.0
     fs[_VZ_INT] = 0.0
 
@@ -277,10 +289,21 @@ def fc_tick(mode: int, sp: np.ndarray, fs: np.ndarray, prm: np.ndarray, x: np.nd
             f_target[:] = fmin
             return
         thrust = _level_command(x, sp[SP_VZ], fs, prm, rates)
+        # A lagged offboard setpoint starts from what the level controller flew.
+        fs[_SP_LAG : _SP_LAG + 3] = rates
     else:
         for i in range(3):
-            rates[i] = min(max(sp[SP_RATES + i], -prm[_RATE_MAX + i]), prm[_RATE_MAX + i])
-            ff[i] = sp[SP_FF + i]
+            r = min(max(sp[SP_RATES + i], -prm[_RATE_MAX + i]), prm[_RATE_MAX + i])
+            alpha = prm[_LAG_ALPHA + i]
+            if alpha < 1.0:
+                # Lag profile: track the lagged setpoint, its own derivative fed forward.
+                step = alpha * (r - fs[_SP_LAG + i])
+                fs[_SP_LAG + i] += step
+                rates[i] = fs[_SP_LAG + i]
+                ff[i] = step / prm[_DT]
+            else:
+                rates[i] = r
+                ff[i] = sp[SP_FF + i]
         thrust = min(max(sp[SP_THRUST], 0.0), 1.0) * 4.0 * fmax
     if on_ground:
         fs[_I : _I + 3] = 0.0

@@ -26,7 +26,7 @@ from offboard.model import GRAVITY
 from offboard.thrust_model import ThrustModel
 
 from .sensors import MagConfig, MagSensor
-from .vehicle import SimConfig, SimVehicle
+from .vehicle import SimConfig, SimVehicle, hover_throttle
 from .world import Q, ROW_SIZE
 
 DANCE_PERIODS_S = (7.0, 17.0, 29.0)
@@ -118,3 +118,46 @@ def thrust_identification_flight(
     tick = np.ceil(t * control_rate_hz - 1e-6).astype(int) - 1
     keep = tick >= 0
     return u_cmd[tick[keep]], np.array([m.accel[2] for m in imu])[keep]
+
+
+def rate_doublets(rate_hz: float, amplitudes: tuple[float, float, float] = (2.0, 2.0, 1.5),
+                  pulse_s: float = 0.2, rest_s: float = 0.4, repeats: int = 2) -> np.ndarray:
+    """Body-rate excitation (n, 3) rad/s, one row per control tick: per axis in turn,
+    ``repeats`` doublets +A, −A, −A, +A of ``pulse_s`` each, then ``rest_s`` at zero: the
+    angle comes back to where it started after each one, so the vehicle stays near level."""
+    n, rest = int(round(pulse_s * rate_hz)), int(round(rest_s * rate_hz))
+    shape = np.concatenate([np.ones(n), -np.ones(2 * n), np.ones(n), np.zeros(rest)])
+    rows = []
+    for axis, a in enumerate(amplitudes):
+        block = np.zeros((repeats * len(shape), 3))
+        block[:, axis] = a * np.tile(shape, repeats)
+        rows.append(block)
+    return np.vstack([np.zeros((rest, 3)), *rows])
+
+
+def rate_identification_flight(sim: SimConfig, seed: int = 0, *, altitude_m: float = 10.0,
+                               control_rate_hz: float = 100.0, level_gain: float = 2.0,
+                               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Fly ``rate_doublets`` from a hover on the simulated FC (its ``rate_lag`` profile
+    included) and return ``(t_cmd, commanded (m, 3), t_imu, gyro (n, 3))`` for
+    ``offboard.rate_model.identify_rates``. A weak levelling term on the truth attitude and
+    a thrust that holds the weight at the current tilt keep the vehicle in the air; the
+    commanded rates logged are what was sent, levelling included."""
+    hover = hover_throttle(sim)
+    doublets = rate_doublets(control_rate_hz)
+    vehicle = SimVehicle(sim, seed=seed, position=(0.0, 0.0, altitude_m), hovering=True)
+    dt = 1.0 / control_rate_hz
+    commanded = np.empty_like(doublets)
+    imu: list[ImuSample] = []
+    for k, rates in enumerate(doublets):
+        x = vehicle.truth()
+        up_body = quat.rotate_inverse(x.q, np.array([0.0, 0.0, 1.0]))
+        # Rotate body z towards world up (small-angle roll/pitch error in the body frame).
+        commanded[k] = rates + level_gain * np.array([-up_body[1], up_body[0], 0.0])
+        u = hover / max(up_body[2], 0.7) + 0.05 * (altitude_m - x.p[2]) - 0.05 * x.v[2]
+        vehicle.set_setpoint(commanded[k], float(np.clip(u, 0.0, 1.0)))
+        imu.extend(m for _, m in vehicle.advance((k + 1) * dt) if isinstance(m, ImuSample))
+        if vehicle.crashed:
+            raise RuntimeError(f"rate identification flight crashed at t = {vehicle.t:.2f} s")
+    return (np.arange(len(doublets)) * dt, commanded, np.array([m.t for m in imu]),
+            np.array([m.gyro for m in imu]))

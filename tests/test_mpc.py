@@ -1,4 +1,5 @@
-"""MPC, reference sampler and disturbance observer: behaviour on the MPC's own model."""
+"""MPC, reference sampler and disturbance observer: behaviour on the MPC's own model, flown
+through the Pilot (which owns the sampler, the observer and the fallback) as in flight."""
 from __future__ import annotations
 
 import numpy as np
@@ -7,6 +8,7 @@ import pytest
 from estimator import NavState
 from estimator import quaternion as quat
 from offboard.disturbance import DisturbanceConfig, DisturbanceEstimator
+from offboard import Pilot, PilotConfig, ThrustModel
 from offboard.model import VehicleParams
 from offboard.mpc import NOMINAL_DISTURBANCE, MpcConfig, MpcController
 from offboard.sampler import ReferenceSampler
@@ -41,20 +43,26 @@ class Circle(Trajectory):
         return FlatOutputs(t, p, circ(1, -s, c), circ(2, -c, -s), circ(3, s, -c), circ(4, c, s), yaw, yaw_rate, o)
 
 
-def fly(controller, trajectory, seconds, x0, d_true=NOMINAL_DISTURBANCE, period=0.01):
-    """Closed loop on the MPC model with the true parameter ``d_true``; returns the
-    position errors (m) and the commands."""
+def fly(controller, trajectory, seconds, x0, d_true=NOMINAL_DISTURBANCE, period=0.01, plant=None):
+    """Closed loop through a Pilot on the MPC model (or ``plant``, a model step function)
+    with the true parameter ``d_true``; returns the position errors (m), the Pilot's
+    commands and the Pilot."""
+    plant = controller.step if plant is None else plant
+    # No solve budget: the result must not depend on the machine's load.
+    pilot = Pilot(controller, PARAMS, ThrustModel(thrust_max=PARAMS.thrust_max), config=PilotConfig(solve_budget_ms=None))
     x = np.asarray(x0, dtype=float)
     errors, commands = [], []
     for i in range(int(round(seconds / period))):
         t = i * period
-        cmd = controller.update(t, NavState(t=t, p=x[:3].copy(), v=x[3:6].copy(), q=x[6:].copy()), trajectory)
+        omega = x[10:13].copy() if len(x) > 10 else np.zeros(3)
+        cmd = pilot.command(t, t, NavState(t=t, p=x[:3].copy(), v=x[3:6].copy(), q=x[6:10].copy(), omega=omega), trajectory)
         commands.append(cmd)
-        x = np.asarray(controller.step(x, np.concatenate([[cmd.thrust], cmd.body_rates]), d_true, period)).ravel()
-        x[6:] = quat.normalize(x[6:])
+        flown = pilot.thrust_model.thrust(cmd.thrust_normalized) / PARAMS.mass
+        x = np.asarray(plant(x, np.concatenate([[flown], cmd.body_rates]), d_true, period)).ravel()
+        x[6:10] = quat.normalize(x[6:10])
         errors.append(np.linalg.norm(x[:3] - trajectory.sample(t + period).p[0]))
         assert np.all(np.isfinite(x))
-    return np.asarray(errors), commands
+    return np.asarray(errors), commands, pilot
 
 
 def on_reference(sampler, t):
@@ -116,16 +124,17 @@ def test_converges_to_hover_from_an_offset_within_the_input_bounds(mpc):
     hover = Circle(0.0, 0.0, duration=10.0)
     q0 = quat.exp(np.array([0.3, -0.2, 0.8]))
     mpc.reset()
-    errors, cmds = fly(mpc, hover, 3.0, np.r_[1.0, -0.8, 0.5, 0.5, 0.0, -0.5, q0])
+    errors, cmds, _ = fly(mpc, hover, 3.0, np.r_[1.0, -0.8, 0.5, 0.5, 0.0, -0.5, q0])
     assert errors[0] > 1.0 and errors[-1] < 0.01
-    thrust = np.array([c.thrust for c in cmds])
-    rates = np.array([c.body_rates for c in cmds])
+    planned = [c for c in cmds if c.source == "mpc"]
+    thrust = np.array([c.thrust for c in planned])
+    rates = np.array([c.body_rates for c in planned])
     lo, hi = mpc.thrust_bounds
     assert np.all((thrust >= lo - 1e-9) & (thrust <= hi + 1e-9))
     assert np.all(np.abs(rates) <= np.asarray(PARAMS.body_rate_max) + 1e-9)
-    # Far from the plan, the first cold-started solves may be rejected (fallback, counted);
-    # once the warm start has caught up every solve is used.
-    assert all(c.ok for c in cmds[10:])
+    # Far from the plan, the first cold-started solves may be rejected (the Pilot's
+    # fallback flies, counted); once the warm start has caught up every solve is used.
+    assert all(c.source == "mpc" for c in cmds[10:])
 
 
 @pytest.mark.parametrize("max_iter", [MpcConfig().max_iter, 3])
@@ -139,14 +148,14 @@ def test_thrust_limit_with_ten_percent_mass_error_stays_stable(max_iter):
     controller = MpcController(PARAMS, MpcConfig(max_iter=max_iter))
     ref = traj.sample(0.0)
     x0 = np.r_[ref.p[0] + [0.2, 0.0, 0.0], ref.v[0], ref.q[0]]
-    errors, cmds = fly(controller, traj, 4.0, x0, d_true=np.r_[0.0, 0.0, 0.0, 1.0 / 1.1])
+    errors, cmds, pilot = fly(controller, traj, 4.0, x0, d_true=np.r_[0.0, 0.0, 0.0, 1.0 / 1.1])
     assert controller.failures == 0
     assert np.max(errors[100:]) < 0.25
     thrust = np.array([c.thrust for c in cmds])
     # The limit is really reached, and never exceeded.
     assert np.mean(thrust >= controller.thrust_bounds[1] - 1e-6) > 0.2
     assert thrust.max() <= controller.thrust_bounds[1] + 1e-9
-    assert abs(controller.disturbance.thrust_scale - 1.0 / 1.1) < 0.01
+    assert abs(pilot.disturbance.thrust_scale - 1.0 / 1.1) < 0.01
 
 
 def test_disturbance_estimation_removes_the_steady_error():
@@ -156,33 +165,47 @@ def test_disturbance_estimation_removes_the_steady_error():
     rmse = {}
     for enabled in (True, False):
         controller = MpcController(PARAMS, MpcConfig(disturbance=DisturbanceConfig(enabled=enabled)))
-        errors, _ = fly(controller, traj, 4.0, x0, d_true=d_true)
+        errors, _, _ = fly(controller, traj, 4.0, x0, d_true=d_true)
         rmse[enabled] = np.sqrt(np.mean(errors[200:] ** 2))
     assert rmse[True] < 0.012 and rmse[False] > 4 * rmse[True]
 
 
-def test_solver_failure_returns_a_safe_command_and_is_counted(mpc):
+def test_solver_failure_is_reported_and_the_pilot_flies_its_fallback(mpc):
     traj = Circle(0.0, 0.0, duration=10.0)
     tilted = quat.exp(np.array([0.4, 0.0, 0.0]))
     state = NavState(0.0, np.array([0.0, 0.0, 1.0]), np.zeros(3), tilted)
     mpc.reset()
     before = mpc.failures
     mpc.fail_next()
-    cmd = mpc.update(0.0, state, traj)  # no previous plan: attitude steering to the reference
+    cmd = mpc.update(0.0, state, traj)
     assert not cmd.ok and mpc.failures == before + 1
-    assert np.all(np.isfinite(cmd.body_rates)) and cmd.body_rates[0] < 0.0  # rolls back level
-    assert mpc.thrust_bounds[0] <= cmd.thrust <= mpc.thrust_bounds[1]
-
-    good = mpc.update(0.01, NavState(0.01, state.p, state.v, tilted), traj)
-    mpc.fail_next()
-    held = mpc.update(0.02, NavState(0.02, state.p, state.v, tilted), traj)  # previous plan, shifted
-    assert good.ok and not held.ok
-    assert abs(held.thrust - good.thrust) < 2.0 and np.all(np.isfinite(held.body_rates))
-
+    assert np.all(np.isfinite(cmd.body_rates)) and mpc.thrust_bounds[0] <= cmd.thrust <= mpc.thrust_bounds[1]
     nan_state = NavState(0.03, np.full(3, np.nan), np.zeros(3), tilted)
     cmd = mpc.update(0.03, nan_state, traj)
     assert not cmd.ok and np.isfinite(cmd.thrust) and np.all(np.isfinite(cmd.body_rates))
-    assert mpc.failures == before + 3
+    assert mpc.failures == before + 2
+
+    pilot = Pilot(mpc, PARAMS, ThrustModel(thrust_max=PARAMS.thrust_max), config=PilotConfig(solve_budget_ms=None))
+    pilot.reset()
+    mpc.fail_next()
+    flown = pilot.command(0.0, 0.0, state, traj)
+    assert flown.source == "fallback" and pilot.counters["solver_failure"] == 1
+    assert flown.body_rates[0] < 0.0  # the geometric fallback rolls back level
+    good = pilot.command(0.01, 0.01, NavState(0.01, state.p, state.v, tilted), traj)
+    assert good.source == "mpc"
+
+
+def test_the_observer_is_fed_the_thrust_that_was_flown():
+    """The fallback's thrust, not the failed solver's, explains the next state change:
+    a vehicle that hovers on a fallback must not look like one with a thrust error."""
+    traj = Circle(0.0, 0.0, duration=10.0)
+    mpc = MpcController(PARAMS, MpcConfig())
+    x0 = np.r_[0.0, 0.0, 1.0, 0.0, 0.0, 0.0, quat.IDENTITY]
+    mpc.fail_next(200)
+    _, cmds, pilot = fly(mpc, traj, 2.0, x0)
+    assert all(c.source == "fallback" for c in cmds)
+    assert abs(pilot.disturbance.thrust_scale - 1.0) < 0.01
+    assert np.all(np.abs(pilot.disturbance.accel) < 0.05)
 
 
 def test_warm_start_saves_iterations():
