@@ -77,6 +77,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=None, metavar="FILE", help="write the [thrust] TOML here")
     p.add_argument("--json", action="store_true")
 
+    p = sub.add_parser("identify-rates", help="FC body-rate time constants from a flight (TOML [mpc] for --config)")
+    p.add_argument("--simulate", action="store_true", help="fly the simulated rate-doublet flight on the [sim.fc] FC")
+    p.add_argument("--recording", type=Path, default=None, metavar="FILE",
+                   help="fit the setpoints against the estimated body rates of a recording (.mcap)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--noise", action="append", default=[], metavar="KEY=VALUE",
+                   help="simulation override, e.g. fc.rate_lag=[0.1,0.1,0.2]")
+    p.add_argument("--config", action="append", default=[], type=Path, help="extra TOML merged over the defaults")
+    p.add_argument("--out", type=Path, default=None, metavar="FILE", help="write the [mpc] TOML here")
+    p.add_argument("--json", action="store_true")
+
     p = sub.add_parser("sweep", help="maximum noise levels, race mode 3 closed loop (thesis 5.6)")
     p.add_argument("--scenario", type=int, choices=(1, 2, 3), required=True,
                    help="1 angular rate (attitude at 20°), 2 position, 3 acceleration + angular rate")
@@ -261,6 +272,10 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "identify-thrust":
             _print_calibration(*experiments.run_identify_thrust(args), args, (
                 "thrust_hover_throttle", "thrust_residual_rms_n", "thrust_u_min", "thrust_u_max", "thrust_samples"))
+        elif args.command == "identify-rates":
+            _print_calibration(*experiments.run_identify_rates(args), args, (
+                "rate_time_constant_roll_s", "rate_time_constant_pitch_s", "rate_time_constant_yaw_s",
+                "rate_residual_rms_roll", "rate_residual_rms_pitch", "rate_residual_rms_yaw", "rate_samples"))
         elif args.command == "sweep":
             summary, plan = sweep.run_sweep(args.scenario, sweep.FlightSpec.from_args(args), args.steps, args.jobs)
             print(to_json(summary) if args.json else sweep.sweep_table(summary, plan))

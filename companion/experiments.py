@@ -18,8 +18,12 @@ from offboard import (
     GeometricConfig, GeometricController, LibraryConfig, MpcConfig, MpcController, Pilot, PilotConfig, VehicleParams,
     library,
 )
+from offboard.rate_model import identify_rates
 from offboard.thrust_model import ThrustModel, identify_thrust
-from sitl import ImuConfig, SimConfig, calibration_dance, heading_errors, lockstep_speed, thrust_identification_flight
+from sitl import (
+    ImuConfig, SimConfig, calibration_dance, heading_errors, lockstep_speed, rate_identification_flight,
+    thrust_identification_flight,
+)
 from sitl.faults import FaultConfig, FaultInjector, fault_metrics, parse_fault
 from sitl.lockstep import CompanionView, LockstepConfig, flight_metrics, fly
 
@@ -321,6 +325,48 @@ def run_identify_thrust(args) -> tuple[dict, str]:
         f"curve = {model.curve:.6g}\n"
     )
     return result, toml
+
+
+def recorded_rates(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(t_cmd, commanded (m, 3), t, measured (n, 3))`` of a recording: the body rates of
+    every setpoint sent and the estimator's body rate (bias-corrected gyro) of every estimate."""
+    from .recording import EstimateRecord, SetpointRecord, read_recording
+
+    cmd_t, cmd, est_t, est = [], [], [], []
+    for r in read_recording(path):
+        if isinstance(r, SetpointRecord):
+            cmd_t.append(r.t)
+            cmd.append(r.body_rates)
+        elif isinstance(r, EstimateRecord):
+            est_t.append(r.t)
+            est.append(r.omega)
+    if not cmd_t or not est_t:
+        raise ValueError(f"{path}: {len(cmd_t)} setpoints and {len(est_t)} estimates; both are needed")
+    return np.array(cmd_t), np.array(cmd).reshape(-1, 3), np.array(est_t), np.array(est).reshape(-1, 3)
+
+
+def run_identify_rates(args) -> tuple[dict, str]:
+    """The FC's body-rate time constants (``offboard.rate_model``) from a flight: the
+    simulated rate-doublet flight on the ``[sim.fc]`` FC (``--simulate``; ``--noise
+    fc.rate_lag=[...]`` or ``--config config/fc_px4.toml`` for PX4's lag) or a recording
+    (``--recording``: setpoints against estimated body rates); returns the JSON result and
+    the ``[mpc]`` TOML table to store. ``sim_rate_lag`` (simulated only): the FC's setpoint lag."""
+    if args.simulate == (args.recording is not None):
+        raise ValueError("identify-rates: give --simulate or --recording FILE")
+    t0 = time.perf_counter()
+    if args.recording is not None:
+        data = recorded_rates(args.recording)
+    else:
+        sim = load_settings(args.config, args.noise).sim
+        data = rate_identification_flight(sim, seed=args.seed)
+    fit = identify_rates(*data)
+    result = {f"rate_time_constant_{a}_s": float(v) for a, v in zip(("roll", "pitch", "yaw"), fit.time_constant)}
+    result.update({f"rate_residual_rms_{a}": float(v) for a, v in zip(("roll", "pitch", "yaw"), fit.residual_rms)})
+    result.update({"rate_time_constant": fit.time_constant.tolist(), "rate_samples": fit.samples})
+    if args.recording is None:
+        result["sim_rate_lag"] = list(sim.fc.rate_lag)
+    result["wall_s"] = time.perf_counter() - t0
+    return result, fit.toml("# companion identify-rates: first-order FC body-rate response per axis (roll, pitch, yaw), s\n")
 
 
 def run_bench(seconds: float = 20.0) -> dict:
