@@ -92,6 +92,13 @@ class Pilot:
     def estimate(self, t: float) -> NavState | None:
         return None if self.estimator is None else self.estimator.state_at(t)
 
+    @property
+    def prediction(self):
+        """The controller's predicted horizon (``offboard.Prediction``: node times, states,
+        inputs) for logging and telemetry; None for a controller without one or before its
+        first plan."""
+        return getattr(self.controller, "prediction", None)
+
     def prepare(self, trajectory: Trajectory) -> None:
         """Build what flying ``trajectory`` needs (the reference table, ~0.1 s for a lap)
         now, outside any control tick; ``command`` builds it on first use otherwise."""

@@ -242,3 +242,16 @@ def test_fc_at_400_hz_is_still_stable():
     config = SimConfig(fc=dataclasses.replace(FcConfig(), rate_hz=400.0))
     t, w = step_response(0, 3.0, config)
     assert w.max() < 1.1 * 3.0 and np.all(np.abs(w[t > 0.15] - 3.0) < 0.1)
+
+
+def test_rate_lag_profile_reproduces_px4s_measured_lag():
+    """PX4 SITL + SIH lags commanded rates by ~90 ms (roll, pitch) and ~190 ms (yaw); the
+    profile in config/fc_px4.toml must show that to the identification, the default FC its
+    own fast response."""
+    from offboard.rate_model import identify_rates
+    from sitl import rate_identification_flight
+
+    lagged = identify_rates(*rate_identification_flight(SimConfig(fc=FcConfig(rate_lag=(0.1, 0.1, 0.2))))).time_constant
+    assert np.all((lagged[:2] > 0.08) & (lagged[:2] < 0.10)) and 0.17 < lagged[2] < 0.21
+    fast = identify_rates(*rate_identification_flight(SimConfig())).time_constant
+    assert np.all(fast < 0.035)

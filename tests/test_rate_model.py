@@ -122,3 +122,16 @@ def test_without_a_compiler_the_mpc_runs_interpreted_and_says_so(monkeypatch, ca
     assert mpc.compiled is None and "no C compiler" in caplog.text
     traj = Circle(0.0, 0.0, duration=5.0)
     assert mpc.update(0.0, NavState(0.0, np.array([0.0, 0.0, 1.0]), np.zeros(3), quat.IDENTITY), traj).ok
+
+
+def test_lockstep_flight_on_the_px4_lag_profile_with_the_rate_model():
+    """The whole loop in lockstep (world, FC with PX4's lag, MPC with the matching model,
+    through the Pilot): the line completes and tracks."""
+    from companion.config import CONFIG_DIR
+    from companion.experiments import fly_experiment, load_settings, make_trajectory
+
+    settings = load_settings([CONFIG_DIR / "fc_px4.toml"])
+    assert tuple(settings.sim.fc.rate_lag) == (0.1, 0.1, 0.2) and settings.mpc.rate_model
+    result, _ = fly_experiment(make_trajectory("line"), settings, "mpc", "truth", seed=0)
+    assert result["completed"] and not result["crashed"]
+    assert result["tracking_position_rmse_m"] < 0.02
