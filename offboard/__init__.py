@@ -4,7 +4,8 @@ from .trajectory import FlatOutputs, PositionTable, Reference, Trajectory
 
 __all__ = ["GRAVITY", "VehicleParams", "allocation_matrix", "rotor_positions", "FlatOutputs", "PositionTable", "Reference", "Trajectory"]
 from .disturbance import DisturbanceConfig, DisturbanceEstimator
-from .mpc import MpcConfig, MpcController, Prediction, mpc_benchmark
+from .mpc import MpcConfig, MpcController, Prediction
+from .mpc_bench import mpc_benchmark
 from .sampler import ReferenceSampler
 
 __all__ += ["DisturbanceConfig", "DisturbanceEstimator", "MpcConfig", "MpcController", "Prediction", "mpc_benchmark", "ReferenceSampler"]
