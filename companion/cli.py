@@ -14,7 +14,7 @@ from .logcommands import add_log_estimate_arguments, add_log_input_arguments
 
 # Commands that need the simulator (the `[sim]` extra); the others never import it, so the
 # vehicle's install (`pip install .`) runs `run`, `trajectory`, `inspect`, `replay`, `ground`.
-SIM_COMMANDS = ("fly", "estimate", "calibrate-mag", "identify-thrust", "sweep", "bench", "sitl")
+SIM_COMMANDS = ("fly", "estimate", "calibrate-mag", "identify-thrust", "identify-rates", "sweep", "bench", "sitl")
 
 
 def _experiment_args(p: argparse.ArgumentParser) -> None:
@@ -84,6 +84,17 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
                    help="simulated airframe differs from the configured one, e.g. rotor_thrust_max=8.075")
     p.add_argument("--config", action="append", default=[], type=ca.input_file, help="extra TOML merged over the defaults")
     p.add_argument("--out", type=ca.output_file, default=None, metavar="FILE", help="write the [thrust] TOML here")
+    p.add_argument("--json", action="store_true")
+
+    p = sub.add_parser("identify-rates", help="FC body-rate time constants from a flight (TOML [mpc] for --config)")
+    p.add_argument("--simulate", action="store_true", help="fly the simulated rate-doublet flight on the [sim.fc] FC")
+    p.add_argument("--recording", type=ca.input_file, default=None, metavar="FILE",
+                   help="fit the setpoints against the estimated body rates of a recording (.mcap)")
+    p.add_argument("--seed", type=ca.seed, default=0)
+    p.add_argument("--noise", action="append", default=[], metavar="KEY=VALUE",
+                   help="simulation override, e.g. fc.rate_lag=[0.1,0.1,0.2]")
+    p.add_argument("--config", action="append", default=[], type=ca.input_file, help="extra TOML merged over the defaults")
+    p.add_argument("--out", type=ca.output_file, default=None, metavar="FILE", help="write the [mpc] TOML here")
     p.add_argument("--json", action="store_true")
 
     p = sub.add_parser("sweep", help="maximum noise levels, race mode 3 closed loop (thesis 5.6)")
@@ -332,6 +343,12 @@ def _dispatch(args) -> int:
 
         _print_calibration(*experiments.run_identify_thrust(args), args, (
             "thrust_hover_throttle", "thrust_residual_rms_n", "thrust_u_min", "thrust_u_max", "thrust_samples"))
+    elif args.command == "identify-rates":
+        from . import experiments
+
+        _print_calibration(*experiments.run_identify_rates(args), args, (
+            "rate_time_constant_roll_s", "rate_time_constant_pitch_s", "rate_time_constant_yaw_s",
+            "rate_residual_rms_roll", "rate_residual_rms_pitch", "rate_residual_rms_yaw", "rate_samples"))
     elif args.command == "sweep":
         from . import sweep
 
