@@ -64,3 +64,27 @@ def test_vehicle_params_validate(tmp_path):
     p.write_text("mass = [\n")
     with pytest.raises(ConfigError, match="not valid TOML"):
         load_toml(p)
+
+
+def test_vehicle_commands_never_import_the_simulator(tmp_path):
+    """``run`` (its checks) and ``trajectory`` work on the vehicle's install, which has no
+    numba and no matplotlib: they must not import ``sitl`` (which needs numba)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    code = ("import sys; from companion.cli import main; "
+            "main(['run', '--set', 'mission.trajectory=hover', '--check-config']); main(['trajectory', 'line']); "
+            "print(sorted(m for m in ('sitl', 'numba', 'matplotlib', 'mavsdk') if m in sys.modules))")
+    result = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120,
+                            env={"PYTHONPATH": str(root), "PATH": "/usr/bin:/bin"})
+    assert result.stdout.strip().splitlines()[-1] == "[]", result.stderr
+
+
+def test_defaults_come_from_the_checkout_or_the_environment(tmp_path, monkeypatch):
+    from companion import config
+
+    assert config.defaults_dir() == config.CONFIG_DIR and (config.CONFIG_DIR / "companion.toml").is_file()
+    monkeypatch.setenv(config.ENV_CONFIG_DIR, str(tmp_path))
+    assert config.defaults_dir() == tmp_path
