@@ -129,7 +129,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         add_vehicle_arguments(p)
         ca.retype(p, {"companion_port": ca.port, "companion_local_port": ca.port, "gcs_port": ca.port,
                       "gcs_local_port": ca.port, "seed": ca.seed, "duration": ca.positive_seconds,
-                      "signing_key_file": ca.input_file})
+                      "signing_key_file": ca.input_name})
     p.add_argument("--keep", type=ca.output_dir, default=None, metavar="DIR", help="keep the run's files (recording, truth) here")
     p.add_argument("--timeout", type=ca.positive_seconds, default=None, help="give up after this many seconds")
     p.add_argument("--json", action="store_true")

@@ -88,6 +88,12 @@ def input_file(text: str) -> Path:
     return path
 
 
+def input_name(text: str) -> str:
+    """argparse type: :func:`input_file`, kept as the text (for options read as strings)."""
+    input_file(text)
+    return text
+
+
 def output_file(text: str) -> Path:
     """argparse type: a file the command may write: not a directory, in a folder that exists."""
     path = Path(text)
