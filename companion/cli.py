@@ -357,10 +357,14 @@ def main(argv: list[str] | None = None) -> int:
     it, no traceback), 130 interrupted (Ctrl-C), 141 output pipe closed (``| head``).
     Anything else is a crash: the traceback and a non-zero code, as Python gives it."""
     argv = sys.argv[1:] if argv is None else argv
+    command = _command(argv) or ""  # "": the top-level help, which lists no command's options
     try:
-        args = build_parser(_command(argv)).parse_args(argv)
+        args = build_parser(command).parse_args(argv)
     except SystemExit as e:  # a refused option (2, message printed) or --help (0)
         return e.code if isinstance(e.code, int) else 2
+    except ModuleNotFoundError as e:  # `sitl` adds the simulator's options
+        print(f"companion {command}: needs {e.name}: pip install 'agile-companion[sim]'", file=sys.stderr)
+        return 2
     try:
         return _dispatch(args)
     except ConfigError as e:
@@ -375,7 +379,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except ModuleNotFoundError as e:
         if args.command in SIM_COMMANDS and e.name in ("numba", "matplotlib"):
-            print(f"companion {args.command}: needs {e.name}: pip install 'agile-companion[sim,plots]'", file=sys.stderr)
+            extra = "sim" if e.name == "numba" else "plots"
+            print(f"companion {args.command}: needs {e.name}: pip install 'agile-companion[{extra}]'", file=sys.stderr)
             return 2
         raise
     except KeyboardInterrupt:

@@ -93,5 +93,8 @@ def test_readme_deployment_steps(installed, tmp_path):
     result = sh(companion, "trajectory", "line", cwd=tmp_path)
     assert result.returncode == 0 and "Duration (s)" in result.stdout, result.stderr
     # The simulator is an extra: its commands say what to install instead of a traceback.
-    result = sh(companion, "fly", "--trajectory", "hover", cwd=tmp_path)
-    assert result.returncode == 2 and "[sim" in result.stderr and "Traceback" not in result.stderr
+    for argv in (["fly", "--trajectory", "hover"], ["sitl", "--vehicle-only"]):
+        result = sh(companion, *argv, cwd=tmp_path)
+        assert result.returncode == 2 and "[sim]" in result.stderr and "Traceback" not in result.stderr, argv
+    result = sh(companion, "--help", cwd=tmp_path)
+    assert result.returncode == 0 and "inspect" in result.stdout
