@@ -413,6 +413,7 @@ def run_sitl_command(args) -> int:
 
     if args.vehicle_only:
         return run_vehicle_command(args)
+    _sim_config(args)  # a bad --noise is refused here, naming it, not in the vehicle's log
     directory = args.keep or Path(tempfile.mkdtemp(prefix="companion-sitl-"))
     directory.mkdir(parents=True, exist_ok=True)
     handlers = {sig: signal.signal(sig, _interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}

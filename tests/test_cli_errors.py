@@ -56,6 +56,7 @@ CASES = [
     (["sweep", "--scenario", "1", "--delay", "-0.1"], ["--delay", "[0, 2]"]),
     (["sitl", "--companion-port", "70000"], ["--companion-port", "65535"]),
     (["sitl", "--timeout", "0"], ["--timeout"]),
+    (["sitl", "--noise", "gnss.rate_hz=-3"], ["--noise", "rate_hz"]),  # was the child's error, in a temp log
     (["sitl", "--mode", "0"], ["--mode"]),
     (["bench", "--seconds", "0"], ["--seconds"]),
     (["trajectory", "line", "--dt", "0"], ["--dt"]),
