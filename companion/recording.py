@@ -739,13 +739,13 @@ class _McapScan:
 
     def _chunk_at(self, pos: int) -> tuple[int, list] | None:
         """(end, records) of a chunk at ``pos`` that decodes and passes its CRC, else None.
-        The cheap checks first: a resync tries every 0x06 byte of a damaged stretch."""
-        found = self._record_at(pos)
-        if found is None or found[0] != Opcode.CHUNK:
+        The cheap checks first, on the bytes in place: a resync tries every 0x06 byte of a
+        damaged stretch. Content: 3 u64 times/size, u32 CRC, then the compression's u32 length."""
+        head = pos + _RECORD_HEAD
+        length = int.from_bytes(self.buf[pos + 1:head], "little")
+        if length < 40 or head + length > self.size or int.from_bytes(self.buf[head + 28:head + 32], "little") > 4:
             return None
-        opcode, end, content = found
-        if len(content) < 40 or int.from_bytes(content[28:32], "little") > 4:
-            return None
+        opcode, end, content = self._record_at(pos)
         try:
             return end, _chunk_records(_parse(opcode, content))
         except Exception:  # noqa: BLE001 - whatever a damaged chunk makes the decoders raise
