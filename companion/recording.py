@@ -743,7 +743,7 @@ class _McapScan:
         damaged stretch. Content: 3 u64 times/size, u32 CRC, then the compression's u32 length."""
         head = pos + _RECORD_HEAD
         length = int.from_bytes(self.buf[pos + 1:head], "little")
-        if length < 40 or head + length > self.size or int.from_bytes(self.buf[head + 28:head + 32], "little") > 4:
+        if self.buf[pos] != Opcode.CHUNK or length < 40 or head + length > self.size or int.from_bytes(self.buf[head + 28:head + 32], "little") > 4:
             return None
         opcode, end, content = self._record_at(pos)
         try:
