@@ -22,7 +22,10 @@ import numpy as np
 
 from links.nmea import GnssDecoder, NmeaFramer, seconds_of_day, sentence_type
 
-from .recording import inspect_recording
+from .recording import RawRecord, inspect_recording, read_recording
+
+GNSS_LINK = "gnss"
+"""The service's name of the GNSS link in a recording (``/raw/gnss``)."""
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 _TLOG_YEARS_US = (946684800 * 10**6, 4102444800 * 10**6)
@@ -163,7 +166,15 @@ def inspect_tlog(path: Path) -> dict:
 
 
 def inspect_mcap(path: Path) -> dict:
-    return {**_empty(), "format": "mcap", **inspect_recording(path)}
+    """A recording (``companion.recording.inspect_recording``), plus its GNSS link decoded
+    again: ``gnss_fixes`` and ``gnss_fix_quality`` (how long the flight had RTK fixed)."""
+    decoder, fixes = GnssDecoder(), []
+    for r in read_recording(path):
+        if isinstance(r, RawRecord) and r.link == GNSS_LINK:
+            fixes += decoder.decode(r.t, r.data)
+    fixes += decoder.flush()
+    return {**_empty(), "format": "mcap", **inspect_recording(path), "gnss_fixes": len(fixes),
+            "gnss_fix_quality": dict(sorted(Counter(str(int(f.fix_quality)) for f in fixes).items()))}
 
 
 INSPECTORS: dict[str, Callable[[Path], dict]] = {"nmea": inspect_nmea, "tlog": inspect_tlog, "mcap": inspect_mcap}
@@ -251,6 +262,7 @@ def _mcap_lines(s: dict) -> list[str]:
         f"  estimates          {s['estimates']:>8d}, setpoints {s['setpoints']}",
     ]
     lines += _counts_table("links (chunks)", {k: v["chunks"] for k, v in s["links"].items()})
+    lines += _counts_table("GNSS fixes by quality", s["gnss_fix_quality"], labels=FIX_QUALITY_LABELS)
     lines += _counts_table("setpoint sources", s["setpoint_sources"])
     if s["timeline"]:
         t0 = s["t_start"]

@@ -131,16 +131,23 @@ def test_fix_qualities_are_labelled():
 
 def test_recording_shows_an_event_timeline_with_reasons_and_damage(tmp_path):
     from companion.recording import Recorder, RecorderConfig
+    from links.base import Chunk
 
     clock = iter(np.arange(0.0, 100.0, 0.5)).__next__
     path = tmp_path / "flight.mcap"
+    lla = np.array([np.radians(47.4), np.radians(8.5), 500.0])
+    epochs = [encode_gnss_epoch(1.7e9 + 0.2 * k, lla, 4 if k < 6 else 5, 20, np.full(3, 0.02), np.zeros(2))
+              for k in range(10)]
     with Recorder(path, {"config": {}}, clock=clock, config=RecorderConfig(fsync=False)) as rec:
+        for k, epoch in enumerate(epochs):
+            rec.chunk(Chunk("gnss", 10.0 + 0.2 * k, epoch, ()))
         rec.event(10.0, "aligned", {"reason": "heading sigma 1.2 deg"})
         rec.event(12.5, "failsafe", {"reason": "GNSS stale", "action": "hold"})
     s = inspect_path(path)
+    assert s["gnss_fixes"] == 10 and s["gnss_fix_quality"] == {"4": 6, "5": 4}
     assert [e["kind"] for e in s["timeline"]] == ["aligned", "failsafe"]
     assert s["corrupt_chunks"] == 0 and s["complete"]
     table = format_inspect(s)
     lines = [line for line in table.splitlines() if "failsafe" in line]
     assert lines and "GNSS stale" in lines[0] and "action=hold" in lines[0] and "2.50 s" in lines[0]
-    assert "0 corrupt chunk(s)" in table
+    assert "0 corrupt chunk(s)" in table and "4 RTK fixed" in table and "5 RTK float" in table
