@@ -134,6 +134,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pattern", default=None, help="vehicle key expression (default agile/*)")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--json", action="store_true", help="JSON lines instead of the table")
+    p.add_argument("--foxglove", default=None, metavar="[HOST:]PORT",
+                   help="also serve the telemetry on a Foxglove WebSocket (host default 127.0.0.1)")
     return parser
 
 
@@ -187,7 +189,16 @@ def _ground(args) -> int:
         table = merge(table, {"session": {"connect": args.connect, "multicast_scouting": False}})
     if args.pattern:
         table["pattern"] = args.pattern
-    return run_ground(build(GroundConfig, table, "ground", "ground"), args.duration, args.json)
+    foxglove = None
+    if args.foxglove is not None:
+        from .foxglove_bridge import FoxgloveConfig, parse_endpoint
+
+        try:
+            host, port = parse_endpoint(args.foxglove)
+        except ValueError as e:
+            raise ConfigError(f"--foxglove {e}") from None
+        foxglove = FoxgloveConfig(host=host, port=port)
+    return run_ground(build(GroundConfig, table, "ground", "ground"), args.duration, args.json, foxglove=foxglove)
 
 
 def _print_result(result: dict, args, title: str, prefixes: list[str], benchmark: dict | None = None) -> None:

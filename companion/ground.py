@@ -8,6 +8,14 @@ keeps the latest data per vehicle and renders rows without a terminal; ``run_gro
 refreshing table / JSON-lines loop. The ground only listens and queries ``status``/``config``:
 there is nothing on the wire it could command the vehicle with.
 
+Without ``connect`` endpoints the ground finds vehicles by Zenoh's multicast scouting (where
+the network allows it) and says on stderr when it found none within ``discover_timeout_s``.
+Two vehicles publishing under one id would have their telemetry merged into one row: each
+vehicle's ``status`` queryable is asked with every replier's answer kept, and more than one
+answering Zenoh session is reported (``instances`` in the rows, a line on stderr).
+With ``--foxglove`` the same subscriptions (plus ``setpoint`` and ``estimator``) also feed a
+Foxglove WebSocket (``companion.foxglove_bridge``).
+
 A locked-down ground (``config/telemetry.example.toml``) connects only (``listen = []``:
 no listener anyone could feed it fake vehicles through), over ``tls`` with its client
 certificate (``tls_mutual``) or ``auth_user``/``auth_password_file``. ``ground_table``
@@ -23,7 +31,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, TextIO
+from typing import TYPE_CHECKING, Any, Callable, Iterable, TextIO
 
 import zenoh
 
@@ -32,7 +40,15 @@ from links.telemetry import SessionConfig, open_session, resolve_session_files
 
 from .config import ConfigError, load_toml, merge
 
+if TYPE_CHECKING:
+    from .foxglove_bridge import FoxgloveConfig
+
 SUBSCRIBED_TOPICS = ("state", "health", "timing", "events")
+SINK_TOPICS = ("setpoint", "estimator")
+"""Subscribed only for a sink (the Foxglove bridge): the table does not show them."""
+
+Sink = Callable[[str, str, dict], None]
+"""``(vehicle key, topic, payload)``, called on Zenoh threads: must return at once."""
 
 
 @dataclass(frozen=True)
@@ -50,6 +66,8 @@ class GroundConfig:
     rate_window_s: float = field(default=2.0, metadata={"range": (0.1, 60.0), "unit": "s"})
     events_kept: int = field(default=20, metadata={"range": (1, 10000)})
     discover_timeout_s: float = field(default=1.0, metadata={"range": (0.01, 60.0), "unit": "s"})
+    instances_check_s: float = field(default=5.0, metadata={"range": (0.1, 3600.0), "unit": "s"})
+    """How often each vehicle's id is checked for more than one answering session."""
 
     def __post_init__(self) -> None:
         try:
@@ -81,6 +99,21 @@ def discover(session: zenoh.Session, pattern: str = "agile/*", timeout_s: float 
     return sorted({str(r.ok.key_expr).removesuffix("/alive") for r in replies if r.ok is not None})
 
 
+def answering_sessions(session: zenoh.Session, vehicle: str, timeout_s: float = 1.0) -> set[str]:
+    """Zenoh ids of the sessions answering ``<vehicle>/status``. Liveliness tokens of one key
+    are merged, so this is how two vehicles under one id show: every reply is kept."""
+    replies = session.get(f"{vehicle}/status", timeout=timeout_s, target=zenoh.QueryTarget.ALL,
+                          consolidation=zenoh.ConsolidationMode.NONE)
+    return {str(r.replier_id.zid) for r in replies if r.ok is not None and r.replier_id is not None}
+
+
+def discovery_summary(session: SessionConfig) -> str:
+    """How the ground looked for vehicles, for the 'no vehicle found' message."""
+    scouting = "multicast scouting on" if session.multicast_scouting else "multicast scouting off"
+    connect = ", ".join(session.connect) if session.connect else "none"
+    return f"{scouting}; connect: {connect}; mode {session.mode}"
+
+
 @dataclass
 class VehicleView:
     """Latest telemetry of one vehicle; ``*_rx`` are arrival times on the ground's clock."""
@@ -96,6 +129,9 @@ class VehicleView:
     events: collections.deque = field(default_factory=collections.deque)
     bad_payloads: int = 0
     state_arrivals: collections.deque = field(default_factory=collections.deque)
+    instances: int | None = None
+    """Sessions answering under this key at the last check (None: not checked yet)."""
+    instances_rx: float | None = None
 
 
 def health_summary(health: dict | None) -> str:
@@ -111,9 +147,10 @@ def health_summary(health: dict | None) -> str:
 class GroundView:
     """Per-vehicle telemetry, fed by Zenoh callbacks, read by ``rows()`` (thread-safe)."""
 
-    def __init__(self, config: GroundConfig, clock: Clock = time.monotonic) -> None:
+    def __init__(self, config: GroundConfig, clock: Clock = time.monotonic, sink: Sink | None = None) -> None:
         self.config = config
         self._clock = clock
+        self._sink = sink
         self._lock = threading.Lock()
         self._vehicles: dict[str, VehicleView] = {}
         self._new_events: collections.deque = collections.deque(maxlen=10 * config.events_kept)
@@ -127,7 +164,7 @@ class GroundView:
         # Subscribe before asking who is there, so no arrival or departure falls between.
         self._declared.append(self._session.liveliness().declare_subscriber(
             f"{p}/alive", self._on_liveliness, history=True))
-        for topic in SUBSCRIBED_TOPICS:
+        for topic in SUBSCRIBED_TOPICS + (SINK_TOPICS if self._sink is not None else ()):
             self._declared.append(self._session.declare_subscriber(f"{p}/{topic}", self._on_sample))
         present = discover(self._session, p, self.config.discover_timeout_s)
         now = self._clock()
@@ -145,6 +182,24 @@ class GroundView:
         if self._session is not None:
             self._session.close()
             self._session = None
+
+    def check_instances(self) -> list[tuple[str, int]]:
+        """Ask each alive vehicle not checked within ``instances_check_s`` how many sessions
+        answer under its key (blocking up to ``discover_timeout_s`` per vehicle: call it from
+        the refresh loop, never a callback); returns the (key, n) found with n > 1."""
+        now = self._clock()
+        with self._lock:
+            due = [k for k, v in self._vehicles.items() if v.alive and
+                   (v.instances_rx is None or now - v.instances_rx >= self.config.instances_check_s)]
+        found = []
+        for key in due:
+            n = len(answering_sessions(self._session, key, self.config.discover_timeout_s))
+            with self._lock:
+                view = self._vehicle(key)
+                view.instances, view.instances_rx = n, self._clock()
+            if n > 1:
+                found.append((key, n))
+        return found
 
     def query(self, vehicle: str, what: str = "status", timeout_s: float = 1.0) -> dict | None:
         """The vehicle's ``status`` or ``config`` answer, None if it did not answer."""
@@ -193,6 +248,8 @@ class GroundView:
             elif topic == "events":
                 view.events.append((now, payload))
                 self._new_events.append({"vehicle": key, "rx": now, "event": payload})
+        if self._sink is not None and isinstance(payload, dict):
+            self._sink(key, topic, payload)
 
     # -- reading ---------------------------------------------------------------------------
 
@@ -246,6 +303,7 @@ class GroundView:
             "latency_ms": timing.get("latency_ms_median"),
             "last_event": last_event,
             "bad_payloads": v.bad_payloads,
+            "instances": v.instances,
         }
 
 
@@ -262,7 +320,8 @@ def render_table(rows: list[dict]) -> str:
         p = r["position"] if isinstance(r["position"], list) and len(r["position"]) == 3 else [None] * 3
         age = _fmt(r["state_age_s"], ".2f") + ("!" if r["stale"] and r["state_age_s"] is not None else "")
         event = "-" if r["last_event"] is None else json.dumps(r["last_event"], separators=(",", ":"))[:40]
-        lines.append(f"{r['vehicle']:<20} {'yes' if r['alive'] else 'no':<5} {age:>6} {r['rate_hz']:>5.1f} "
+        name = r["vehicle"] if (r.get("instances") or 0) <= 1 else f"{r['vehicle']} x{r['instances']}!"
+        lines.append(f"{name:<20} {'yes' if r['alive'] else 'no':<5} {age:>6} {r['rate_hz']:>5.1f} "
                      f"{_fmt(p[0], '.2f'):>8} {_fmt(p[1], '.2f'):>8} {_fmt(p[2], '.2f'):>8} "
                      f"{_fmt(r['speed_mps'], '.2f'):>7} {_fmt(r['latency_ms'], '.2f'):>6}  "
                      f"{r['health']:<16} {event}")
@@ -270,28 +329,58 @@ def render_table(rows: list[dict]) -> str:
 
 
 def run_ground(config: GroundConfig, duration_s: float | None = None, as_json: bool = False,
-               out: TextIO = sys.stdout, clock: Clock = time.monotonic) -> int:
+               out: TextIO = sys.stdout, clock: Clock = time.monotonic,
+               foxglove: FoxgloveConfig | None = None, err: TextIO | None = None) -> int:
     """Show the vehicles' telemetry until ``duration_s`` (None: until Ctrl-C); returns the
-    exit code (1 if the session cannot open). Text: a table refreshed at ``refresh_hz``
-    (redrawn in place on a terminal). ``as_json``: per refresh one JSON object per vehicle
-    (``rows()`` keys plus ``ground_t``), and one ``{"vehicle", "rx", "event"}`` line per event."""
-    view = GroundView(config, clock)
+    exit code (1 if the session or the Foxglove server cannot open). Text: a table refreshed
+    at ``refresh_hz`` (redrawn in place on a terminal). ``as_json``: per refresh one JSON
+    object per vehicle (``rows()`` keys plus ``ground_t``), ``{"ground_t", "vehicles": []}``
+    while there is none, and one ``{"vehicle", "rx", "event"}`` line per event. On ``err``
+    (stderr): no vehicle found after discovery, ids answered by several sessions, the
+    Foxglove address and, at the end, its counters. ``foxglove``: also serve the telemetry
+    on a Foxglove WebSocket."""
+    err = sys.stderr if err is None else err
+    bridge = None
+    if foxglove is not None:
+        from .foxglove_bridge import FoxgloveBridge
+
+        bridge = FoxgloveBridge(foxglove)
+        try:
+            bridge.start()
+        except Exception as e:  # foxglove-sdk missing, port in use: the SDK's own error types
+            print(f"companion ground: cannot start the Foxglove server on {foxglove.host}:{foxglove.port}: {e}",
+                  file=err)
+            return 1
+        print(f"companion ground: Foxglove WebSocket on ws://{foxglove.host}:{bridge.port}", file=err)
+    view = GroundView(config, clock, sink=None if bridge is None else bridge.submit)
     try:
         view.start()
     except zenoh.ZError as e:
-        print(f"companion ground: cannot open the Zenoh session: {e}", file=sys.stderr)
+        print(f"companion ground: cannot open the Zenoh session: {e}", file=err)
+        if bridge is not None:
+            bridge.stop()
         return 1
+    if not view.rows():
+        print(f"companion ground: no vehicle found on {config.pattern} within {config.discover_timeout_s:g} s "
+              f"({discovery_summary(config.session)}); still listening", file=err)
+    err.flush()
     period = 1.0 / config.refresh_hz
     redraw = not as_json and out.isatty()
     t_end = None if duration_s is None else time.monotonic() + duration_s
     try:
         while True:
+            for key, n in view.check_instances():
+                print(f"companion ground: {n} sessions answer as {key}: two vehicles share one id, "
+                      "their telemetry is merged in one row", file=err)
             if as_json:
                 for e in view.take_events():
                     out.write(json.dumps(e) + "\n")
                 now = clock()
-                for row in view.rows():
+                rows = view.rows()
+                for row in rows:
                     out.write(json.dumps({"ground_t": now, **row}) + "\n")
+                if not rows:
+                    out.write(json.dumps({"ground_t": now, "vehicles": []}) + "\n")
             else:
                 out.write(("\x1b[H\x1b[2J" if redraw else "\n") + render_table(view.rows()))
             out.flush()
@@ -303,4 +392,7 @@ def run_ground(config: GroundConfig, duration_s: float | None = None, as_json: b
         pass
     finally:
         view.stop()
+        if bridge is not None:
+            bridge.stop()
+            print(f"companion ground: foxglove {json.dumps(bridge.health())}", file=err)
     return 0
