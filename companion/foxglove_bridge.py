@@ -13,7 +13,7 @@ Per vehicle ``<key>`` (``agile/<vehicle_id>``), standard Foxglove schemas:
 |---|---|---|
 | ``/<key>/pose`` | ``foxglove.PoseInFrame`` (frame ``world``, ENU) | ``state`` p, q |
 | ``/tf`` | ``foxglove.FrameTransform`` world → ``<key>/base_link`` (FLU) | ``state`` |
-| ``/<key>/scene`` | ``foxglove.SceneUpdate``: ``vehicle`` body, ``covariance`` ellipsoid (position block, ``sigma_scale`` σ), ``trail`` (positions seen), ``reference`` / ``horizon`` line strips when the state carries them | ``state`` |
+| ``/<key>/scene`` | ``foxglove.SceneUpdate``: ``vehicle`` body, ``covariance`` ellipsoid (position block, ``sigma_scale`` σ), ``trail`` (positions seen, at ``trail_hz``), ``reference`` / ``horizon`` line strips when the state carries them | ``state`` |
 | ``/<key>/events`` | ``foxglove.Log`` | ``events`` |
 | ``/<key>/state``, ``/setpoint``, ``/health``, ``/estimator``, ``/timing`` | JSON (the payload as sent) | the topic |
 
@@ -26,7 +26,6 @@ process clock; it stays in the JSON channels). foxglove-sdk is imported here onl
 from __future__ import annotations
 
 import collections
-import json
 import statistics
 import threading
 import time
@@ -37,6 +36,7 @@ import numpy as np
 
 from estimator import quaternion
 from links.base import Clock
+from links.telemetry import encode
 
 JSON_TOPICS = ("state", "setpoint", "health", "estimator", "timing")
 WORLD_FRAME = "world"
@@ -55,6 +55,7 @@ class FoxgloveConfig:
     trail_points: int = field(default=600, metadata={"range": (2, 100_000)})
     trail_step_m: float = field(default=0.05, metadata={"range": (0.0, 100.0), "unit": "m"})
     """A position joins the trail once it is this far from the trail's last point."""
+    trail_hz: float = field(default=2.0, metadata={"range": (0.1, 100.0), "unit": "Hz"})
     sigma_scale: float = field(default=2.0, metadata={"range": (0.1, 10.0)})
     """The covariance ellipsoid's half-axes in standard deviations."""
     cost_window: int = field(default=2000, metadata={"range": (10, 1_000_000)})
@@ -98,6 +99,9 @@ def ellipsoid(cov: np.ndarray, sigma_scale: float) -> tuple[np.ndarray, np.ndarr
     (3, 3) covariance; None when it is not finite."""
     if not np.all(np.isfinite(cov)):
         return None
+    diag = np.diag(cov)
+    if np.array_equal(cov, np.diag(diag)):  # what the service sends: no decomposition needed
+        return 2.0 * sigma_scale * np.sqrt(np.clip(diag, 0.0, None)), np.array([1.0, 0.0, 0.0, 0.0])
     eigval, eigvec = np.linalg.eigh(0.5 * (cov + cov.T))
     if np.linalg.det(eigvec) < 0:
         eigvec[:, 0] = -eigvec[:, 0]  # a rotation, not a reflection
@@ -180,7 +184,7 @@ class FoxgloveBridge:
         try:
             import foxglove
             import foxglove.channels
-            import foxglove.schemas
+            import foxglove.messages
         except ImportError:
             raise RuntimeError("--foxglove needs foxglove-sdk: pip install 'agile-companion[ground]'") from None
         self._fg = foxglove
@@ -208,13 +212,14 @@ class FoxgloveBridge:
 
     def health(self) -> dict:
         """``submitted``, ``dropped`` (queue full), ``published``, ``bad`` (payloads that do not
-        fit their topic), ``errors`` (SDK failures), ``queued``, ``publish_us_median`` (the
-        worker's convert + log time per payload over the last ``cost_window``)."""
+        fit their topic), ``errors`` (SDK failures), ``queued``, ``publish_cpu_us_median`` (the
+        worker's CPU time to convert and log one payload, over the last ``cost_window``: wall
+        time on a loaded machine would measure the other processes)."""
         with self._lock:
             out = dict(self._counts)
             cost = list(self._cost_ns)
         return {**out, "submitted": self._submitted, "dropped": self._dropped, "queued": len(self._queue),
-                "publish_us_median": statistics.median(cost) / 1e3 if cost else None, "error": self.error}
+                "publish_cpu_us_median": statistics.median(cost) / 1e3 if cost else None, "error": self.error}
 
     # -- worker ----------------------------------------------------------------------------
 
@@ -229,7 +234,7 @@ class FoxgloveBridge:
                 rx, vehicle, topic, payload = self._queue.popleft()
             except IndexError:
                 return
-            t0 = time.perf_counter_ns()
+            t0 = time.thread_time_ns()
             try:
                 ok = self._publish(rx, vehicle, topic, payload)
             except Exception as e:  # an SDK failure costs this message, never the worker
@@ -237,7 +242,7 @@ class FoxgloveBridge:
                 key = "errors"
             else:
                 key = "published" if ok else "bad"
-            cost = time.perf_counter_ns() - t0
+            cost = time.thread_time_ns() - t0
             with self._lock:
                 self._counts[key] += 1
                 self._cost_ns.append(cost)
@@ -256,7 +261,7 @@ class FoxgloveBridge:
     def _publish(self, rx: float, vehicle: str, topic: str, payload: dict) -> bool:
         ns = int(rx * 1e9)
         if topic in JSON_TOPICS:
-            self._channel(vehicle, topic).log(json.dumps(payload).encode(), log_time=ns)
+            self._channel(vehicle, topic).log(encode(payload), log_time=ns)
         if topic == "state":
             return self._state(rx, ns, vehicle, payload)
         if topic == "events":
@@ -264,15 +269,14 @@ class FoxgloveBridge:
         return topic in JSON_TOPICS
 
     def _state(self, rx: float, ns: int, vehicle: str, state: dict) -> bool:
-        s = self._fg.schemas
+        s = self._fg.messages
         p, q = _vec3(state.get("p")), _quat(state.get("q"))
         if p is None or q is None:
             return False
         trail = self._trails.get(vehicle)
         if trail is None:
             trail = self._trails[vehicle] = Trail(collections.deque(maxlen=self.config.trail_points))
-        grown = trail.last is None or np.linalg.norm(p - trail.last) >= self.config.trail_step_m
-        if grown:
+        if trail.last is None or np.linalg.norm(p - trail.last) >= self.config.trail_step_m:
             trail.last = p
             trail.points.append(s.Point3(x=p[0], y=p[1], z=p[2]))
         # Building messages nobody subscribed to is most of the cost: skip them.
@@ -288,13 +292,12 @@ class FoxgloveBridge:
         self._tf.log(s.FrameTransform(timestamp=stamp, parent_frame_id=WORLD_FRAME, child_frame_id=body,
                                       translation=position, rotation=orientation), log_time=ns)
         if scene_ch.has_sinks():
-            scene_ch.log(s.SceneUpdate(entities=self._entities(rx, stamp, body, position, state, trail, grown)),
+            scene_ch.log(s.SceneUpdate(entities=self._entities(rx, stamp, body, position, state, trail)),
                          log_time=ns)
         return True
 
-    def _entities(self, rx: float, stamp: Any, body: str, position: Any, state: dict, trail: Trail,
-                  grown: bool) -> list:
-        s = self._fg.schemas
+    def _entities(self, rx: float, stamp: Any, body: str, position: Any, state: dict, trail: Trail) -> list:
+        s = self._fg.messages
         identity = s.Pose(position=s.Vector3(), orientation=s.Quaternion(w=1.0))
         entities = [s.SceneEntity(
             timestamp=stamp, frame_id=body, id="vehicle", frame_locked=True,
@@ -311,9 +314,9 @@ class FoxgloveBridge:
                     x=axes[1], y=axes[2], z=axes[3], w=axes[0])), size=s.Vector3(x=size[0], y=size[1], z=size[2]),
                     color=s.Color(r=0.9, g=0.9, b=0.2, a=0.35))]))
         lines = []
-        # Foxglove keeps an entity until it is replaced: the trail goes out when it grows, and
-        # once a second for a viewer that subscribed while the vehicle stood still.
-        if grown or rx - trail.sent >= 1.0:
+        # Foxglove keeps an entity until it is replaced: the trail (hundreds of points) goes
+        # out at trail_hz, not with every state.
+        if rx - trail.sent >= 1.0 / self.config.trail_hz:
             trail.sent = rx
             lines.append(("trail", list(trail.points), s.Color(r=0.3, g=0.8, b=1.0, a=0.8)))
         for key, color in (("reference", s.Color(r=0.2, g=1.0, b=0.2, a=0.9)),
@@ -328,10 +331,10 @@ class FoxgloveBridge:
         return entities
 
     def _event(self, rx: float, ns: int, vehicle: str, event: dict) -> bool:
-        s = self._fg.schemas
+        s = self._fg.messages
         kind = str(event.get("kind", "event"))
         detail = {k: v for k, v in event.items() if k != "kind"}
         self._channel(vehicle, "events").log(s.Log(
             timestamp=s.Timestamp.from_epoch_secs(rx), level=getattr(s.LogLevel, event_level(kind)),
-            message=f"{kind} {json.dumps(detail, separators=(',', ':'))}", name=vehicle), log_time=ns)
+            message=f"{kind} {encode(detail).decode()}", name=vehicle), log_time=ns)
         return True
