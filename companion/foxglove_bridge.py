@@ -39,6 +39,8 @@ from links.base import Clock
 from links.telemetry import encode
 
 JSON_TOPICS = ("state", "setpoint", "health", "estimator", "timing")
+CHANNELS = ("pose", "scene", "events") + JSON_TOPICS
+"""Each vehicle's channels, ``topic(vehicle, name)``; plus the shared ``/tf``."""
 WORLD_FRAME = "world"
 _WARNING_KINDS = ("failsafe", "abort", "fault", "error", "lost", "timeout")
 
@@ -72,6 +74,16 @@ def parse_endpoint(text: str, default_host: str = "127.0.0.1") -> tuple[str, int
     if not 0 <= number <= 65535 or not host:
         raise ValueError(f"{text!r}: expected [HOST:]PORT, port 0..65535")
     return host, number
+
+
+def topic(vehicle: str, name: str) -> str:
+    """The Foxglove topic of one of a vehicle's ``CHANNELS`` (``config/foxglove/layout.json``
+    names those of ``agile/agile1``)."""
+    return f"/{vehicle}/{name}"
+
+
+def body_frame(vehicle: str) -> str:
+    return f"{vehicle}/base_link"
 
 
 def position_block(state: dict) -> np.ndarray | None:
@@ -250,11 +262,10 @@ class FoxgloveBridge:
     def _channel(self, vehicle: str, name: str) -> Any:
         ch = self._channels.get((vehicle, name))
         if ch is None:
-            topic = f"/{vehicle}/{name}"
             fc = self._fg.channels
             make = {"pose": fc.PoseInFrameChannel, "scene": fc.SceneUpdateChannel, "events": fc.LogChannel}.get(name)
-            ch = (make(topic, context=self._context) if make is not None
-                  else self._fg.Channel(topic, message_encoding="json", context=self._context))
+            ch = (make(topic(vehicle, name), context=self._context) if make is not None
+                  else self._fg.Channel(topic(vehicle, name), message_encoding="json", context=self._context))
             self._channels[(vehicle, name)] = ch
         return ch
 
@@ -286,7 +297,7 @@ class FoxgloveBridge:
         stamp = s.Timestamp.from_epoch_secs(rx)
         position = s.Vector3(x=p[0], y=p[1], z=p[2])
         orientation = s.Quaternion(x=q[1], y=q[2], z=q[3], w=q[0])
-        body = f"{vehicle}/base_link"
+        body = body_frame(vehicle)
         pose_ch.log(s.PoseInFrame(timestamp=stamp, frame_id=WORLD_FRAME,
                                   pose=s.Pose(position=position, orientation=orientation)), log_time=ns)
         self._tf.log(s.FrameTransform(timestamp=stamp, parent_frame_id=WORLD_FRAME, child_frame_id=body,

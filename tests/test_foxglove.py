@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import json
 import socket
+from pathlib import Path
 import statistics
 import struct
 import time
@@ -17,13 +18,14 @@ pytest.importorskip("foxglove")
 websockets_sync = pytest.importorskip("websockets.sync.client")
 
 from companion.foxglove_bridge import (  # noqa: E402
-    FoxgloveBridge, FoxgloveConfig, ellipsoid, event_level, parse_endpoint, position_block,
+    CHANNELS, FoxgloveBridge, FoxgloveConfig, body_frame, ellipsoid, event_level, parse_endpoint, position_block, topic,
 )
 from companion.ground import GroundConfig, GroundView  # noqa: E402
 from estimator import quaternion  # noqa: E402
 from links.telemetry import SessionConfig, Telemetry, TelemetryConfig  # noqa: E402
 
 SUBPROTOCOL = "foxglove.sdk.v1"
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def free_port() -> int:
@@ -180,6 +182,32 @@ def test_covariance_ellipsoid_follows_the_position_block():
     assert event_level("failsafe") == "Warning" and event_level("phase") == "Info"
 
 
+def test_shipped_layout_uses_the_bridge_topics():
+    """config/foxglove/layout.json: a 3D panel following the vehicle, plots, a log panel, and
+    every topic it names is one the bridge serves for the default vehicle id."""
+    from companion.config import load_toml
+
+    layout = json.loads((ROOT / "config" / "foxglove" / "layout.json").read_text())
+    vid = load_toml(ROOT / "config" / "companion.toml")["telemetry"]["vehicle_id"]
+    vehicle = f"agile/{vid}"
+    served = {topic(vehicle, name) for name in CHANNELS} | {"/tf"}
+    panels = layout["configById"]
+    kinds = {key.split("!")[0] for key in panels}
+    assert {"3D", "Plot", "RosOut"} <= kinds
+    named = set()
+    for key, cfg in panels.items():
+        named |= set(cfg.get("topics", {}))
+        named |= {p["value"].split(".")[0] for p in cfg.get("paths", [])}
+        named |= {cfg[k] for k in ("topicToRender", "topicPath") if k in cfg}
+        if key.startswith("3D"):
+            assert cfg["followTf"] == body_frame(vehicle)
+    assert named and named <= served, named - served
+
+    def leaves(node):
+        return [node] if isinstance(node, str) else leaves(node["first"]) + leaves(node["second"])
+    assert sorted(leaves(layout["layout"])) == sorted(panels)
+
+
 # -- over the network ---------------------------------------------------------------------------
 
 def vehicle_state(i: int) -> dict:
@@ -269,7 +297,7 @@ def test_viewer_decodes_the_published_pose(vehicle_and_ground):
         assert states and states[-1]["phase"] == "track" and scenes > 0
         h = bridge.health()
         assert h["errors"] == 0 and h["bad"] == 0 and h["published"] >= matched
-        print(f"bridge publish {h['publish_cpu_us_median']:.1f} us median per payload (viewer subscribed to "
+        print(f"bridge CPU {h['publish_cpu_us_median']:.1f} us median per payload (viewer subscribed to "
               f"pose, state, scene), {h['published']} payloads")
     finally:
         client.close()
@@ -310,7 +338,7 @@ def test_a_viewer_that_never_reads_blocks_nothing():
         got = [decode_pose_in_frame(p)["p"][0] for topic, _, p in reader.messages(3.0)
                if topic == "/agile/v1/pose"]
         assert got and got[-1] == pytest.approx(last_x), (got[-3:], last_x)
-        print(f"submit {statistics.median(costs) / 1e3:.2f} us median; bridge {h['publish_cpu_us_median']:.1f} us "
+        print(f"submit {statistics.median(costs) / 1e3:.2f} us median; bridge CPU {h["publish_cpu_us_median"]:.1f} us "
               f"median per payload with a stuck viewer; dropped {h['dropped']} of {h['submitted']} in the queue")
     finally:
         for c in (stuck, reader):
