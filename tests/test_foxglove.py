@@ -338,7 +338,7 @@ def test_a_viewer_that_never_reads_blocks_nothing():
         got = [decode_pose_in_frame(p)["p"][0] for topic, _, p in reader.messages(3.0)
                if topic == "/agile/v1/pose"]
         assert got and got[-1] == pytest.approx(last_x), (got[-3:], last_x)
-        print(f"submit {statistics.median(costs) / 1e3:.2f} us median; bridge CPU {h["publish_cpu_us_median"]:.1f} us "
+        print(f"submit {statistics.median(costs) / 1e3:.2f} us median; bridge CPU {h['publish_cpu_us_median']:.1f} us "
               f"median per payload with a stuck viewer; dropped {h['dropped']} of {h['submitted']} in the queue")
     finally:
         for c in (stuck, reader):
