@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import json
 import math
+import os
 import select
 import signal
 import socket
@@ -329,3 +330,62 @@ def test_ground_reports_a_session_that_cannot_open(capsys):
     assert run_ground(cfg, duration_s=0.1, out=io.StringIO()) == 1
     assert "cannot open the Zenoh session" in capsys.readouterr().err
 
+
+
+# -- discovery: scouting, nothing found, one id answered twice ---------------------------------
+
+def test_ground_finds_a_vehicle_by_scouting_without_connect():
+    """No ``connect``: Zenoh's multicast scouting finds the vehicle (unique id, so other
+    sessions on this machine cannot answer the pattern)."""
+    vid = f"scout{os.getpid()}"
+    tel = Telemetry(TelemetryConfig(vehicle_id=vid, session=SessionConfig(listen=("tcp/127.0.0.1:0",))), dict, dict)
+    tel.start()
+    try:
+        assert tel.wait_ready(10.0), tel.health()
+        out, err = io.StringIO(), io.StringIO()
+        cfg = GroundConfig(pattern=f"agile/{vid}", discover_timeout_s=2.0, session=SessionConfig(listen=()))
+        assert run_ground(cfg, duration_s=0.3, as_json=True, out=out, err=err) == 0
+        lines = [json.loads(x) for x in out.getvalue().splitlines()]
+        assert any(x.get("vehicle") == f"agile/{vid}" and x["alive"] for x in lines), lines
+        assert "no vehicle found" not in err.getvalue()
+    finally:
+        tel.stop()
+
+
+def test_ground_says_when_it_finds_no_vehicle():
+    out, err = io.StringIO(), io.StringIO()
+    cfg = GroundConfig(pattern=f"agile/nobody{os.getpid()}", discover_timeout_s=0.2, refresh_hz=10.0,
+                       session=loopback(connect=(f"tcp/127.0.0.1:{free_port()}",)))
+    assert run_ground(cfg, duration_s=0.35, as_json=True, out=out, err=err) == 0
+    lines = err.getvalue().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"companion ground: no vehicle found on agile/nobody{os.getpid()} "
+                                                   "within 0.2 s (multicast scouting off; connect: tcp/127.0.0.1:")
+    rows = [json.loads(x) for x in out.getvalue().splitlines()]
+    assert len(rows) >= 2 and all(set(r) == {"ground_t", "vehicles"} and r["vehicles"] == [] for r in rows)
+    # The table says it too, as an empty table.
+    out = io.StringIO()
+    assert run_ground(cfg, duration_s=0.05, out=out, err=io.StringIO()) == 0
+    assert out.getvalue().strip().startswith("vehicle")
+
+
+def test_ground_reports_two_vehicles_under_one_id():
+    ports = [free_port(), free_port()]
+    tels = [Telemetry(TelemetryConfig(vehicle_id="twin", session=loopback(listen=(f"tcp/127.0.0.1:{p}",))), dict, dict)
+            for p in ports]
+    single = Telemetry(TelemetryConfig(vehicle_id="solo", session=loopback(connect=(f"tcp/127.0.0.1:{ports[0]}",))),
+                       dict, dict)
+    try:
+        for tel in tels + [single]:
+            tel.start()
+            assert tel.wait_ready(10.0), tel.health()
+        cfg = GroundConfig(session=loopback(listen=(), connect=tuple(f"tcp/127.0.0.1:{p}" for p in ports)))
+        out, err = io.StringIO(), io.StringIO()
+        assert run_ground(cfg, duration_s=0.3, as_json=True, out=out, err=err) == 0
+        assert "companion ground: 2 sessions answer as agile/twin: two vehicles share one id" in err.getvalue()
+        assert "agile/solo" not in err.getvalue()
+        rows = {x["vehicle"]: x for x in map(json.loads, out.getvalue().splitlines()) if "vehicle" in x}
+        assert rows["agile/twin"]["instances"] == 2 and rows["agile/solo"]["instances"] == 1
+        assert "agile/twin x2!" in render_table(list(rows.values()))
+    finally:
+        for tel in tels + [single]:
+            tel.stop()
