@@ -119,6 +119,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--keep", type=Path, default=None, metavar="DIR", help="keep the run's files (recording, truth) here")
     p.add_argument("--timeout", type=float, default=None, help="give up after this many seconds")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--foxglove", default=None, metavar="[HOST:]PORT",
+                   help="serve the flight's telemetry on a Foxglove WebSocket (ground bridge beside the loopback)")
 
     p = sub.add_parser("inspect", help="summary of a capture: NMEA log, MAVLink tlog, recording")
     p.add_argument("path", type=Path)

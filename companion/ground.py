@@ -41,7 +41,7 @@ from links.telemetry import SessionConfig, open_session, resolve_session_files
 from .config import ConfigError, load_toml, merge
 
 if TYPE_CHECKING:
-    from .foxglove_bridge import FoxgloveConfig
+    from .foxglove_bridge import FoxgloveBridge, FoxgloveConfig
 
 SUBSCRIBED_TOPICS = ("state", "health", "timing", "events")
 SINK_TOPICS = ("setpoint", "estimator")
@@ -328,6 +328,44 @@ def render_table(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def open_foxglove(foxglove: FoxgloveConfig, err: TextIO) -> FoxgloveBridge | None:
+    """A started Foxglove bridge (its address said on ``err``), or None with the reason."""
+    from .foxglove_bridge import FoxgloveBridge
+
+    bridge = FoxgloveBridge(foxglove)
+    try:
+        bridge.start()
+    except Exception as e:  # foxglove-sdk missing, port in use: the SDK's own error types
+        print(f"companion ground: cannot start the Foxglove server on {foxglove.host}:{foxglove.port}: {e}", file=err)
+        return None
+    print(f"companion ground: Foxglove WebSocket on ws://{foxglove.host}:{bridge.port}", file=err)
+    return bridge
+
+
+def serve_foxglove(config: GroundConfig, foxglove: FoxgloveConfig,
+                   err: TextIO | None = None) -> Callable[[], None] | None:
+    """Serve the vehicles' telemetry on a Foxglove WebSocket in the background, without the
+    table (``companion sitl --foxglove``): returns the function that stops it, or None (the
+    reason on ``err``) when the server or the Zenoh session cannot open."""
+    err = sys.stderr if err is None else err
+    bridge = open_foxglove(foxglove, err)
+    if bridge is None:
+        return None
+    view = GroundView(config, sink=bridge.submit)
+    try:
+        view.start()
+    except zenoh.ZError as e:
+        print(f"companion ground: cannot open the Zenoh session: {e}", file=err)
+        bridge.stop()
+        return None
+
+    def stop() -> None:
+        view.stop()
+        bridge.stop()
+        print(f"companion ground: foxglove {json.dumps(bridge.health())}", file=err)
+    return stop
+
+
 def run_ground(config: GroundConfig, duration_s: float | None = None, as_json: bool = False,
                out: TextIO = sys.stdout, clock: Clock = time.monotonic,
                foxglove: FoxgloveConfig | None = None, err: TextIO | None = None) -> int:
@@ -342,16 +380,9 @@ def run_ground(config: GroundConfig, duration_s: float | None = None, as_json: b
     err = sys.stderr if err is None else err
     bridge = None
     if foxglove is not None:
-        from .foxglove_bridge import FoxgloveBridge
-
-        bridge = FoxgloveBridge(foxglove)
-        try:
-            bridge.start()
-        except Exception as e:  # foxglove-sdk missing, port in use: the SDK's own error types
-            print(f"companion ground: cannot start the Foxglove server on {foxglove.host}:{foxglove.port}: {e}",
-                  file=err)
+        bridge = open_foxglove(foxglove, err)
+        if bridge is None:
             return 1
-        print(f"companion ground: Foxglove WebSocket on ws://{foxglove.host}:{bridge.port}", file=err)
     view = GroundView(config, clock, sink=None if bridge is None else bridge.submit)
     try:
         view.start()

@@ -333,8 +333,26 @@ def run_sitl_command(args) -> int:
         return run_vehicle_command(args)
     directory = args.keep or Path(tempfile.mkdtemp(prefix="companion-sitl-"))
     directory.mkdir(parents=True, exist_ok=True)
-    result = fly_loopback(args.trajectory, args.mode, LoopbackRun(directory), seed=args.seed or 0, delay=args.delay,
-                          noise=args.noise, timeout=args.timeout)
+    overrides, stop_foxglove = None, None
+    if args.foxglove is not None:
+        # The ground bridge beside the loopback, on the service's telemetry endpoint.
+        from .foxglove_bridge import FoxgloveConfig, parse_endpoint
+        from .ground import GroundConfig, serve_foxglove
+        from links.telemetry import SessionConfig
+
+        host, port = parse_endpoint(args.foxglove)
+        endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+        overrides = {"telemetry.session": {"listen": [endpoint]}}
+        stop_foxglove = serve_foxglove(GroundConfig(session=SessionConfig(
+            listen=(), connect=(endpoint,), multicast_scouting=False)), FoxgloveConfig(host=host, port=port))
+        if stop_foxglove is None:
+            return 1
+    try:
+        result = fly_loopback(args.trajectory, args.mode, LoopbackRun(directory), seed=args.seed or 0,
+                              delay=args.delay, noise=args.noise, timeout=args.timeout, service_overrides=overrides)
+    finally:
+        if stop_foxglove is not None:
+            stop_foxglove()
     if args.json:
         print(to_json(result))
     else:
