@@ -166,7 +166,8 @@ class FoxgloveBridge:
         self.config = config
         self._wall = wall
         self._queue: collections.deque[tuple[float, str, str, dict]] = collections.deque(maxlen=config.queue_size)
-        self._submitted = 0  # written by submit only (under the GIL; read approximately)
+        self._submit_lock = threading.Lock()
+        self._submitted = 0
         self._dropped = 0
         self._lock = threading.Lock()
         self._counts = {"published": 0, "bad": 0, "errors": 0}
@@ -183,10 +184,14 @@ class FoxgloveBridge:
 
     def submit(self, vehicle: str, topic: str, payload: dict) -> None:
         """Queue one decoded telemetry payload; returns at once (oldest dropped when full)."""
-        if len(self._queue) == self._queue.maxlen:
-            self._dropped += 1
-        self._queue.append((self._wall(), vehicle, topic, payload))
-        self._submitted += 1
+        item = (self._wall(), vehicle, topic, payload)
+        # Zenoh calls back from several threads: the lock (held for a few instructions, never
+        # by the worker while it converts) keeps the counts exact.
+        with self._submit_lock:
+            if len(self._queue) == self._queue.maxlen:
+                self._dropped += 1
+            self._queue.append(item)
+            self._submitted += 1
 
     # -- lifecycle -------------------------------------------------------------------------
 
