@@ -276,8 +276,8 @@ class FoxgloveBridge:
 
     def _publish(self, rx: float, vehicle: str, topic: str, payload: dict) -> bool:
         ns = int(rx * 1e9)
-        if topic in JSON_TOPICS:
-            self._channel(vehicle, topic).log(encode(payload), log_time=ns)
+        if topic in JSON_TOPICS and (ch := self._channel(vehicle, topic)).has_sinks():
+            ch.log(encode(payload), log_time=ns)
         if topic == "state":
             return self._state(rx, ns, vehicle, payload)
         if topic == "events":
