@@ -186,7 +186,8 @@ class GroundView:
     def check_instances(self) -> list[tuple[str, int]]:
         """Ask each alive vehicle not checked within ``instances_check_s`` how many sessions
         answer under its key (blocking up to ``discover_timeout_s`` per vehicle: call it from
-        the refresh loop, never a callback); returns the (key, n) found with n > 1."""
+        the refresh loop, never a callback); returns the (key, n) newly found with n > 1 (a
+        count that changed since the last check)."""
         now = self._clock()
         with self._lock:
             due = [k for k, v in self._vehicles.items() if v.alive and
@@ -196,8 +197,9 @@ class GroundView:
             n = len(answering_sessions(self._session, key, self.config.discover_timeout_s))
             with self._lock:
                 view = self._vehicle(key)
+                before = view.instances
                 view.instances, view.instances_rx = n, self._clock()
-            if n > 1:
+            if n > 1 and n != before:
                 found.append((key, n))
         return found
 

@@ -386,6 +386,15 @@ def test_ground_reports_two_vehicles_under_one_id():
         rows = {x["vehicle"]: x for x in map(json.loads, out.getvalue().splitlines()) if "vehicle" in x}
         assert rows["agile/twin"]["instances"] == 2 and rows["agile/solo"]["instances"] == 1
         assert "agile/twin x2!" in render_table(list(rows.values()))
+        # Said once, not at every check.
+        view = GroundView(GroundConfig(instances_check_s=0.1, session=cfg.session))
+        view.start()
+        try:
+            assert view.check_instances() == [("agile/twin", 2)]
+            time.sleep(0.15)
+            assert view.check_instances() == [] and view.vehicle("agile/twin").instances == 2
+        finally:
+            view.stop()
     finally:
         for tel in tels + [single]:
             tel.stop()
