@@ -175,6 +175,7 @@ class FoxgloveBridge:
         self._stopping = threading.Event()
         self._thread: threading.Thread | None = None
         self._server: Any = None
+        self._port = 0
         self._fg: Any = None
         self._channels: dict[tuple[str, str], Any] = {}
         self._trails: dict[str, Trail] = {}
@@ -209,6 +210,7 @@ class FoxgloveBridge:
         self._server = foxglove.start_server(
             name="agile-companion ground", host=self.config.host, port=self.config.port,
             context=self._context, message_backlog_size=self.config.client_backlog)
+        self._port = self._server.port
         self._tf = foxglove.channels.FrameTransformChannel("/tf", context=self._context)
         self._stopping.clear()
         self._thread = threading.Thread(target=self._run, name="foxglove", daemon=True)
@@ -216,7 +218,8 @@ class FoxgloveBridge:
 
     @property
     def port(self) -> int:
-        return self._server.port
+        """The bound port (the one chosen when configured as 0); kept after ``stop``."""
+        return self._port
 
     def stop(self) -> None:
         self._stopping.set()

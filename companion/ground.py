@@ -344,11 +344,25 @@ def open_foxglove(foxglove: FoxgloveConfig, err: TextIO) -> FoxgloveBridge | Non
     return bridge
 
 
-def serve_foxglove(config: GroundConfig, foxglove: FoxgloveConfig,
-                   err: TextIO | None = None) -> Callable[[], None] | None:
+@dataclass
+class FoxgloveGround:
+    """A ground view feeding a Foxglove bridge in the background (``serve_foxglove``)."""
+
+    view: GroundView
+    bridge: FoxgloveBridge
+    err: TextIO
+
+    def stop(self) -> None:
+        """Unsubscribe, stop the server, and say the bridge's counters on ``err``."""
+        self.view.stop()
+        self.bridge.stop()
+        print(f"companion ground: foxglove {json.dumps(self.bridge.health())}", file=self.err)
+
+
+def serve_foxglove(config: GroundConfig, foxglove: FoxgloveConfig, err: TextIO | None = None) -> FoxgloveGround | None:
     """Serve the vehicles' telemetry on a Foxglove WebSocket in the background, without the
-    table (``companion sitl --foxglove``): returns the function that stops it, or None (the
-    reason on ``err``) when the server or the Zenoh session cannot open."""
+    table (``companion sitl --foxglove``); None (the reason on ``err``) when the server or the
+    Zenoh session cannot open."""
     err = sys.stderr if err is None else err
     bridge = open_foxglove(foxglove, err)
     if bridge is None:
@@ -360,12 +374,7 @@ def serve_foxglove(config: GroundConfig, foxglove: FoxgloveConfig,
         print(f"companion ground: cannot open the Zenoh session: {e}", file=err)
         bridge.stop()
         return None
-
-    def stop() -> None:
-        view.stop()
-        bridge.stop()
-        print(f"companion ground: foxglove {json.dumps(bridge.health())}", file=err)
-    return stop
+    return FoxgloveGround(view, bridge, err)
 
 
 def run_ground(config: GroundConfig, duration_s: float | None = None, as_json: bool = False,

@@ -333,7 +333,7 @@ def run_sitl_command(args) -> int:
         return run_vehicle_command(args)
     directory = args.keep or Path(tempfile.mkdtemp(prefix="companion-sitl-"))
     directory.mkdir(parents=True, exist_ok=True)
-    overrides, stop_foxglove = None, None
+    overrides, foxglove = None, None
     if args.foxglove is not None:
         # The ground bridge beside the loopback, on the service's telemetry endpoint.
         from .foxglove_bridge import FoxgloveConfig, parse_endpoint
@@ -343,16 +343,16 @@ def run_sitl_command(args) -> int:
         host, port = parse_endpoint(args.foxglove)
         endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
         overrides = {"telemetry.session": {"listen": [endpoint]}}
-        stop_foxglove = serve_foxglove(GroundConfig(session=SessionConfig(
+        foxglove = serve_foxglove(GroundConfig(session=SessionConfig(
             listen=(), connect=(endpoint,), multicast_scouting=False)), FoxgloveConfig(host=host, port=port))
-        if stop_foxglove is None:
+        if foxglove is None:
             return 1
     try:
         result = fly_loopback(args.trajectory, args.mode, LoopbackRun(directory), seed=args.seed or 0,
                               delay=args.delay, noise=args.noise, timeout=args.timeout, service_overrides=overrides)
     finally:
-        if stop_foxglove is not None:
-            stop_foxglove()
+        if foxglove is not None:
+            foxglove.stop()
     if args.json:
         print(to_json(result))
     else:

@@ -4,6 +4,7 @@ Foxglove WebSocket protocol (subscribe, binary message frames, protobuf decoded 
 from __future__ import annotations
 
 import contextlib
+import io
 import json
 import socket
 from pathlib import Path
@@ -20,7 +21,7 @@ websockets_sync = pytest.importorskip("websockets.sync.client")
 from companion.foxglove_bridge import (  # noqa: E402
     CHANNELS, FoxgloveBridge, FoxgloveConfig, body_frame, ellipsoid, event_level, parse_endpoint, position_block, topic,
 )
-from companion.ground import GroundConfig, GroundView  # noqa: E402
+from companion.ground import GroundConfig, run_ground, serve_foxglove  # noqa: E402
 from estimator import quaternion  # noqa: E402
 from links.telemetry import SessionConfig, Telemetry, TelemetryConfig  # noqa: E402
 
@@ -219,24 +220,35 @@ def vehicle_state(i: int) -> dict:
 
 @pytest.fixture
 def vehicle_and_ground():
-    """A vehicle (the project's Telemetry) listening on loopback, and a ground view that
-    connects to it and feeds a bridge on a free port."""
+    """A vehicle (the project's Telemetry) listening on loopback, and the ground's Foxglove
+    bridge connected to it on a free port (``serve_foxglove``, as ``companion sitl --foxglove``)."""
     port = free_port()
     tel = Telemetry(TelemetryConfig(vehicle_id="v1", state_hz=1000.0, setpoint_hz=1000.0, session=SessionConfig(
         listen=(f"tcp/127.0.0.1:{port}",), multicast_scouting=False)), dict, dict)
     tel.start()
     assert tel.wait_ready(10.0), tel.health()
-    bridge = FoxgloveBridge(FoxgloveConfig(port=0))
-    bridge.start()
-    view = GroundView(GroundConfig(session=SessionConfig(
-        listen=(), connect=(f"tcp/127.0.0.1:{port}",), multicast_scouting=False)), sink=bridge.submit)
-    view.start()
+    err = io.StringIO()
+    ground = serve_foxglove(GroundConfig(session=SessionConfig(
+        listen=(), connect=(f"tcp/127.0.0.1:{port}",), multicast_scouting=False)), FoxgloveConfig(port=0), err)
+    assert ground is not None, err.getvalue()
     try:
-        yield tel, view, bridge
+        yield tel, ground.view, ground.bridge
     finally:
-        view.stop()
-        bridge.stop()
+        ground.stop()
         tel.stop()
+    assert f"Foxglove WebSocket on ws://127.0.0.1:{ground.bridge.port}" in err.getvalue()
+    assert '"errors": 0' in err.getvalue()
+
+
+def test_a_port_in_use_is_an_error_not_a_crash():
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        err = io.StringIO()
+        cfg = GroundConfig(session=SessionConfig(listen=(), multicast_scouting=False))
+        assert run_ground(cfg, duration_s=0.1, out=io.StringIO(), err=err,
+                          foxglove=FoxgloveConfig(port=s.getsockname()[1])) == 1
+        assert "cannot start the Foxglove server on 127.0.0.1:" in err.getvalue()
 
 
 def test_viewer_decodes_the_published_pose(vehicle_and_ground):
