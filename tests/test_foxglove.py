@@ -307,6 +307,16 @@ def test_viewer_decodes_the_published_pose(vehicle_and_ground):
             assert abs(pose["sec"] - time.time()) < 60 and abs(log_ns / 1e9 - time.time()) < 60
         assert matched >= 10, (matched, len(poses))
         assert states and states[-1]["phase"] == "track" and scenes > 0
+
+        # Events as foxglove.Log: timestamp = 1, level = 2 (3 = Warning), message = 3, name = 4.
+        client.subscribe(["/agile/v1/events"])
+        time.sleep(0.2)
+        tel.publish("events", {"t": 1.0, "kind": "failsafe", "reason": "IMU stale", "action": "land"})
+        logs = [protobuf_fields(p) for topic, _, p in client.messages(2.0) if topic == "/agile/v1/events"]
+        assert logs, bridge.health()
+        assert logs[0][2] == [3] and logs[0][4] == [b"agile/v1"]
+        assert logs[0][3][0].decode().startswith("failsafe {") and b'"reason":"IMU stale"' in logs[0][3][0]
+
         h = bridge.health()
         assert h["errors"] == 0 and h["bad"] == 0 and h["published"] >= matched
         print(f"bridge CPU {h['publish_cpu_us_median']:.1f} us median per payload (viewer subscribed to "
