@@ -328,6 +328,15 @@ def test_viewer_decodes_the_published_pose(vehicle_and_ground):
 def test_a_viewer_that_never_reads_blocks_nothing():
     """A client subscribed to everything that never reads: the bridge keeps converting at
     full speed, submit stays a deque append, and a second client still gets the last pose."""
+    idle = FoxgloveBridge(FoxgloveConfig(port=0, queue_size=1000))  # the cost when nobody watches
+    idle.start()
+    try:
+        for k in range(500):
+            idle.submit("agile/v1", "state", vehicle_state(k))
+        assert wait_for(lambda: idle.health()["published"] == 500, 10.0), idle.health()
+        idle_us = idle.health()["publish_cpu_us_median"]
+    finally:
+        idle.stop()
     bridge = FoxgloveBridge(FoxgloveConfig(port=0, client_backlog=16, queue_size=256))
     bridge.start()
     stuck = reader = None
@@ -360,8 +369,9 @@ def test_a_viewer_that_never_reads_blocks_nothing():
         got = [decode_pose_in_frame(p)["p"][0] for topic, _, p in reader.messages(3.0)
                if topic == "/agile/v1/pose"]
         assert got and got[-1] == pytest.approx(last_x), (got[-3:], last_x)
-        print(f"submit {statistics.median(costs) / 1e3:.2f} us median; bridge CPU {h['publish_cpu_us_median']:.1f} us "
-              f"median per payload with a stuck viewer; dropped {h['dropped']} of {h['submitted']} in the queue")
+        print(f"submit {statistics.median(costs) / 1e3:.2f} us median; bridge CPU per state payload (median) "
+              f"{idle_us:.1f} us without a viewer, {h['publish_cpu_us_median']:.1f} us with a stuck one subscribed "
+              f"to everything; dropped {h['dropped']} of {h['submitted']} in the queue")
     finally:
         for c in (stuck, reader):
             if c is not None:
