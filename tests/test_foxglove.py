@@ -101,7 +101,7 @@ class FoxgloveClient:
     def __init__(self, port: int) -> None:
         self._stack = contextlib.ExitStack()
         self.ws = self._stack.enter_context(websockets_sync.connect(
-            f"ws://127.0.0.1:{port}", subprotocols=[SUBPROTOCOL], open_timeout=5.0))
+            f"ws://127.0.0.1:{port}", subprotocols=[SUBPROTOCOL], open_timeout=5.0, close_timeout=0.5))
         self.channels: dict[str, dict] = {}
         self._subs: dict[int, str] = {}
 
@@ -263,11 +263,10 @@ def test_viewer_decodes_the_published_pose(vehicle_and_ground):
         while not wanted <= set(client.channels) and time.monotonic() < t_end:
             tel.publish("state", vehicle_state(i))
             tel.publish("setpoint", {"t": 0.0, "body_rates": np.zeros(3), "thrust_normalized": 0.5, "source": "mpc"})
-            if i == 0:
-                tel.publish("events", {"t": 0.0, "kind": "failsafe", "reason": "test"})
+            if i % 20 == 0:  # until the ground's subscription has reached the vehicle
+                tel.publish("events", {"t": 0.0, "kind": "phase", "reason": "test"})
             i += 1
-            time.sleep(0.01)
-            list(client.messages(0.0))  # reads advertisements
+            list(client.messages(0.01))  # reads advertisements
         client.wait_channels(wanted, 1.0)
         schemas = {t: (c["encoding"], c.get("schemaName")) for t, c in client.channels.items()}
         assert schemas["/agile/v1/pose"] == ("protobuf", "foxglove.PoseInFrame")
@@ -292,8 +291,8 @@ def test_viewer_decodes_the_published_pose(vehicle_and_ground):
                 states.append(json.loads(payload))
             else:
                 scenes += 1
-            if len(poses) >= 50:
-                break
+            if poses and round(poses[-1][1]["p"][0], 6) == max(sent):
+                break  # the last one published
         assert poses, bridge.health()
         matched = 0
         for log_ns, pose in poses:
@@ -312,7 +311,7 @@ def test_viewer_decodes_the_published_pose(vehicle_and_ground):
         client.subscribe(["/agile/v1/events"])
         time.sleep(0.2)
         tel.publish("events", {"t": 1.0, "kind": "failsafe", "reason": "IMU stale", "action": "land"})
-        logs = [protobuf_fields(p) for topic, _, p in client.messages(2.0) if topic == "/agile/v1/events"]
+        logs = next(([protobuf_fields(p)] for topic, _, p in client.messages(2.0) if topic == "/agile/v1/events"), [])
         assert logs, bridge.health()
         assert logs[0][2] == [3] and logs[0][4] == [b"agile/v1"]
         assert logs[0][3][0].decode().startswith("failsafe {") and b'"reason":"IMU stale"' in logs[0][3][0]
@@ -366,8 +365,11 @@ def test_a_viewer_that_never_reads_blocks_nothing():
         h = bridge.health()
         assert h["bad"] == 1 and h["errors"] == 0
         last_x = vehicle_state(n)["p"][0]
-        got = [decode_pose_in_frame(p)["p"][0] for topic, _, p in reader.messages(3.0)
-               if topic == "/agile/v1/pose"]
+        got = []
+        for topic, _, p in reader.messages(5.0):
+            got.append(decode_pose_in_frame(p)["p"][0])
+            if got[-1] == pytest.approx(last_x):
+                break
         assert got and got[-1] == pytest.approx(last_x), (got[-3:], last_x)
         print(f"submit {statistics.median(costs) / 1e3:.2f} us median; bridge CPU per state payload (median) "
               f"{idle_us:.1f} us without a viewer, {h['publish_cpu_us_median']:.1f} us with a stuck one subscribed "
