@@ -316,6 +316,30 @@ def test_viewer_decodes_the_published_pose(vehicle_and_ground):
         assert logs[0][2] == [3] and logs[0][4] == [b"agile/v1"]
         assert logs[0][3][0].decode().startswith("failsafe {") and b'"reason":"IMU stale"' in logs[0][3][0]
 
+        # The scene: foxglove.SceneUpdate entities = 2; SceneEntity id = 3, spheres = 9, lines = 11;
+        # SpherePrimitive size = 2. The 2-sigma ellipsoid of variances 0.01/0.02/0.03 m^2, and
+        # reference / horizon line strips when the state carries them.
+        s = vehicle_state(i + 100)
+        s["reference"] = [[0.0, 0.0, 1.0], [1.0, 0.0, 1.0], [2.0, 1.0, 1.0]]
+        s["horizon"] = [[0.0, 0.0, 1.0], [0.5, 0.1, 1.0]]
+        ids = set()
+        t_end = time.monotonic() + 3.0
+        while not {"reference", "horizon"} <= ids and time.monotonic() < t_end:
+            tel.publish("state", s)
+            for topic, _, payload in client.messages(0.05):
+                if topic != "/agile/v1/scene":
+                    continue
+                for raw in protobuf_fields(payload).get(2, []):
+                    entity = protobuf_fields(raw)
+                    ids.add(entity[3][0].decode())
+                    if entity[3][0] == b"covariance":
+                        size = protobuf_fields(protobuf_fields(entity[9][0])[2][0])
+                        np.testing.assert_allclose([size[k][0] for k in (1, 2, 3)],
+                                                   4.0 * np.sqrt([0.01, 0.02, 0.03]), rtol=1e-12)
+                    if entity[3][0] == b"reference":
+                        assert len(protobuf_fields(entity[11][0])[5]) == 3  # LinePrimitive points = 5
+        assert {"vehicle", "covariance", "reference", "horizon"} <= ids, ids
+
         h = bridge.health()
         assert h["errors"] == 0 and h["bad"] == 0 and h["published"] >= matched
         print(f"bridge CPU {h['publish_cpu_us_median']:.1f} us median per payload (viewer subscribed to "
