@@ -47,6 +47,8 @@ _WARNING_KINDS = ("failsafe", "abort", "fault", "error", "lost", "timeout")
 
 @dataclass(frozen=True)
 class FoxgloveConfig:
+    """Where the bridge serves, how much it buffers, what it draws."""
+
     host: str = "127.0.0.1"
     port: int = field(default=8765, metadata={"range": (0, 65535)})
     """0: any free port (``FoxgloveBridge.port`` tells which)."""
@@ -64,14 +66,15 @@ class FoxgloveConfig:
 
 
 def parse_endpoint(text: str, default_host: str = "127.0.0.1") -> tuple[str, int]:
-    """``[HOST:]PORT`` → (host, port); ``ValueError`` with the reason otherwise."""
-    host, sep, port = text.rpartition(":")
-    host = host.strip("[]") if sep else default_host
+    """``[HOST:]PORT`` → (host, port), ``default_host`` when none is given; ``ValueError``
+    with the reason otherwise."""
+    host, _, port = text.rpartition(":")
+    host = host.strip("[]") or default_host
     try:
         number = int(port)
     except ValueError:
         raise ValueError(f"{text!r}: expected [HOST:]PORT with a numeric port") from None
-    if not 0 <= number <= 65535 or not host:
+    if not 0 <= number <= 65535:
         raise ValueError(f"{text!r}: expected [HOST:]PORT, port 0..65535")
     return host, number
 

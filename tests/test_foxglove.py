@@ -155,6 +155,7 @@ def test_parse_endpoint():
     assert parse_endpoint("8765") == ("127.0.0.1", 8765)
     assert parse_endpoint("0.0.0.0:9000") == ("0.0.0.0", 9000)
     assert parse_endpoint("[::1]:9000") == ("::1", 9000)
+    assert parse_endpoint(":9000") == ("127.0.0.1", 9000)
     for bad in ("", "host:", "x:70000", ":abc", "-1"):
         with pytest.raises(ValueError, match="PORT"):
             parse_endpoint(bad)
