@@ -147,6 +147,8 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--keep", type=ca.output_dir, default=None, metavar="DIR", help="keep the run's files (recording, truth) here")
     p.add_argument("--timeout", type=ca.positive_seconds, default=None, help="give up after this many seconds")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--foxglove", default=None, metavar="[HOST:]PORT",
+                   help="serve the flight's telemetry on a Foxglove WebSocket (ground bridge beside the loopback)")
 
     p = sub.add_parser("inspect", help="summary of a capture: NMEA log, MAVLink tlog, recording")
     p.add_argument("path", type=ca.input_file)
@@ -165,6 +167,8 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--pattern", default=None, help="vehicle key expression (default agile/*)")
     p.add_argument("--duration", type=ca.positive_seconds, default=None, help="stop after this many seconds")
     p.add_argument("--json", action="store_true", help="JSON lines instead of the table")
+    p.add_argument("--foxglove", default=None, metavar="[HOST:]PORT",
+                   help="also serve the telemetry on a Foxglove WebSocket (host default 127.0.0.1)")
     return parser
 
 
@@ -245,7 +249,16 @@ def _ground(args) -> int:
         table = merge(table, {"session": {"connect": args.connect, "multicast_scouting": False}})
     if args.pattern:
         table["pattern"] = args.pattern
-    return run_ground(build(GroundConfig, table, "ground", "ground"), args.duration, args.json)
+    foxglove = None
+    if args.foxglove is not None:
+        from .foxglove_bridge import FoxgloveConfig, parse_endpoint
+
+        try:
+            host, port = parse_endpoint(args.foxglove)
+        except ValueError as e:
+            raise ConfigError(f"--foxglove {e}") from None
+        foxglove = FoxgloveConfig(host=host, port=port)
+    return run_ground(build(GroundConfig, table, "ground", "ground"), args.duration, args.json, foxglove=foxglove)
 
 
 def _print_result(result: dict, args, title: str, prefixes: list[str], benchmark: dict | None = None) -> None:

@@ -416,10 +416,26 @@ def run_sitl_command(args) -> int:
     _sim_config(args)  # a bad --noise is refused here, naming it, not in the vehicle's log
     directory = args.keep or Path(tempfile.mkdtemp(prefix="companion-sitl-"))
     directory.mkdir(parents=True, exist_ok=True)
+    overrides, foxglove = None, None
+    if args.foxglove is not None:
+        # The ground bridge beside the loopback, on the service's telemetry endpoint.
+        from .foxglove_bridge import FoxgloveConfig, parse_endpoint
+        from .ground import GroundConfig, serve_foxglove
+        from links.telemetry import SessionConfig
+
+        host, port = parse_endpoint(args.foxglove)
+        endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+        overrides = {"telemetry.session": {"listen": [endpoint]}}
+        foxglove = serve_foxglove(GroundConfig(session=SessionConfig(
+            listen=(), connect=(endpoint,), multicast_scouting=False)), FoxgloveConfig(host=host, port=port))
+        if foxglove is None:
+            if args.keep is None:
+                shutil.rmtree(directory, ignore_errors=True)
+            return 1
     handlers = {sig: signal.signal(sig, _interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         result = fly_loopback(args.trajectory, args.mode, LoopbackRun(directory), seed=args.seed or 0,
-                              delay=args.delay, noise=args.noise, timeout=args.timeout)
+                              delay=args.delay, noise=args.noise, timeout=args.timeout, service_overrides=overrides)
         vehicle = LoopbackRun(directory).truth.with_suffix(".json")
         pacing = json.loads(vehicle.read_text()).get("pacing", {}) if vehicle.exists() else {}
     except Interrupted as e:
@@ -430,6 +446,8 @@ def run_sitl_command(args) -> int:
         print(f"companion sitl: {e}" + (f"; the service's log ends:\n{tail}" if tail else ""), file=sys.stderr)
         return 1
     finally:
+        if foxglove is not None:
+            foxglove.stop()
         for sig, handler in handlers.items():
             signal.signal(sig, handler)
         if args.keep is None:
