@@ -17,7 +17,10 @@ IMU noise enter the covariance independently of the attitude.
 An IMU sample is a 6-tuple ``(gx, gy, gz, ax, ay, az)``: instantaneous body rate (rad/s)
 and specific force (m/s²). A step from sample ``u0`` at ``t0`` to ``u1`` at ``t1`` uses
 their mean (trapezoidal rule), which removes the half-sample time shift a one-sided hold
-would add (0.05 m/s of velocity error at 38 m/s² and 400 Hz).
+would add (0.05 m/s of velocity error at 38 m/s² and 400 Hz). The steps of one filter
+interval — one sample, or several when the IMU is down-sampled to the filter rate — are
+integrated into increments (:func:`integrate`), and the filter predicts once per interval
+(:func:`predict_mean`, :meth:`ErrorStateEKF.predict`).
 """
 from __future__ import annotations
 

@@ -167,8 +167,9 @@ class DelayCompensatedFilter:
             for r in node.records:
                 x, P = self._fuse_record(r, node, x, P, first=r is rec)
             node.x, node.P = x, P
-        self._fresh = k + 1
-        self._latest = None
+        if rec.accepted:  # a rejected or unusable measurement leaves every later node as it was
+            self._fresh = k + 1
+            self._latest = None
         if rec.accepted is None:
             return "invalid"
         return ("recovered" if rec.forced else "accepted") if rec.accepted else "rejected"
