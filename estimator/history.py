@@ -242,6 +242,7 @@ class DelayCompensatedFilter:
         self.nodes.insert(k + 1, split)
         self._times.insert(k + 1, t_split)
         self._fresh = min(self._fresh, k + 1)
+        self._latest = None  # the later nodes are stepped differently now
         return k + 1
 
     def _close(self, m: int) -> None:
@@ -257,6 +258,7 @@ class DelayCompensatedFilter:
             self._fresh += 1
         self.nodes.append(node)
         self._times.append(t)
+        self._latest = None
         self._pending = pending[m:]
         self._pending_delta = fold(imu, t, self._pending) if self._pending else DELTA_ZERO
         self._trim()

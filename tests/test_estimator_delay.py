@@ -11,7 +11,7 @@ import pytest
 
 from estimator import Estimator, EstimatorConfig
 from estimator import synthetic as syn
-from estimator.measurements import GnssFix, ImuSample, NavState
+from estimator.measurements import GnssFix, ImuSample, MagSample, NavState
 
 SPEC = syn.SyntheticSpec(duration=8.0, gnss_latency=0.4, mag_latency=0.15, gnss_velocity_sigma=0.05, seed=3)
 CONFIG = EstimatorConfig(gnss_latency_s=0.4, mag_latency_s=0.15, attitude_interval_s=0.05)
@@ -184,3 +184,23 @@ def test_compensation_beats_ignoring_the_delay():
     assert good["position_rmse_m"] < 0.022
     assert good["attitude_rmse_deg"] < 0.6
     assert naive["position_rmse_m"] > 10 * good["position_rmse_m"]
+
+
+def test_queries_do_not_change_the_estimate(run):
+    """The same stream with and without a state query after every sample: the same estimate
+    (queries only read; what they cache is dropped when a measurement makes a node, here
+    unusable magnetometer samples a sample back, between two 100 Hz nodes)."""
+    queried, quiet = _started(run), _started(run)
+    t0 = queried.state().t
+    imu = [s for _, s in run.events if isinstance(s, ImuSample) and s.t > t0][:800]
+    for i, s in enumerate(imu):
+        queried.add(s)
+        quiet.add(s)
+        queried.state()
+        queried.state_at(s.t + 0.003)
+        if i % 3 == 2:
+            bad = MagSample(imu[i - 1].t, np.zeros(3))
+            assert queried.add(bad) == quiet.add(bad) == "invalid"
+            a, b = queried.state(), quiet.state()
+            np.testing.assert_array_equal(a.p, b.p)
+            np.testing.assert_array_equal(a.covariance, b.covariance)
