@@ -172,8 +172,9 @@ class DelayCompensatedFilter:
             for r in node.records:
                 x, P = self._fuse_record(r, node, x, P, first=r is rec)
             node.x, node.P = x, P
-        self._fresh = k + 1
-        self._latest = None
+        if rec.accepted:  # a rejected or unusable measurement leaves every later node as it was
+            self._fresh = k + 1
+            self._latest = None
         if rec.accepted is None:
             return "invalid"
         return ("recovered" if rec.forced else "accepted") if rec.accepted else "rejected"
@@ -246,6 +247,7 @@ class DelayCompensatedFilter:
         self.nodes.insert(k + 1, split)
         self._times.insert(k + 1, t_split)
         self._fresh = min(self._fresh, k + 1)
+        self._latest = None  # the later nodes are stepped differently now
         return k + 1
 
     def _close(self, m: int) -> None:
@@ -261,6 +263,7 @@ class DelayCompensatedFilter:
             self._fresh += 1
         self.nodes.append(node)
         self._times.append(t)
+        self._latest = None
         self._pending = pending[m:]
         self._pending_delta = fold(imu, t, self._pending) if self._pending else DELTA_ZERO
         self._trim()
