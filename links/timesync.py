@@ -126,14 +126,15 @@ class TimeSync:
         self._fit = (float(t_ref), float(off_ref + a), float(b))
 
     def health(self) -> dict:
-        """``converged``, ``offset_s`` (FC − local, at the newest sample), ``skew_ppm`` (FC clock
-        rate − 1, parts per million), ``samples`` (in the fit window), ``rtt_ms_median`` /
+        """``converged``, ``offset_s`` (at the newest sample: local time = FC time + offset_s,
+        the sign of ``ClockMap.offset``; :meth:`offset_at` is FC − local, PX4's sign),
+        ``skew_ppm`` (FC clock rate − local clock rate, parts per million), ``samples`` (in the fit window), ``rtt_ms_median`` /
         ``rtt_ms_p99`` (over the last 256 answers), ``counters``."""
         rtt = np.asarray(self._rtts) * 1e3
         fit = self._fit
         return {
             "converged": self.converged,
-            "offset_s": None if fit is None else fit[1],
+            "offset_s": None if fit is None else -fit[1],
             "skew_ppm": None if fit is None else fit[2] * 1e6,
             "samples": len(self._samples),
             "rtt_ms_median": float(np.median(rtt)) if len(rtt) else None,

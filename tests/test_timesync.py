@@ -175,7 +175,7 @@ def test_timesync_with_the_virtual_vehicle():
         ours = link.health()
         assert ours["clock_source"] == "timesync"
         assert ours["counters"]["timesync_answered"] > 0 and ours["timesync"]["rtt_ms_p99"] is not None
-        # ours: vehicle − companion; theirs: companion − vehicle (at their latest samples,
+        # ours: companion − vehicle; theirs: vehicle − companion (at their latest samples,
         # same clock rate: no skew between them).
         assert abs(ours["timesync"]["offset_s"] + theirs["offset_s"]) < 1e-3
     finally:
