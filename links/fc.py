@@ -241,12 +241,13 @@ class FcLink:
         """``state`` (``no_device`` | ``waiting`` for a first heartbeat | ``connected`` |
         ``lost``), ``connection``, ``target``, ``armed``, ``mode``, ``system_status``,
         ``heartbeat_age_s``, ``last_data_age_s``, ``rates_hz``, ``imu_rate_requested_hz`` /
-        ``imu_rate_delivered_hz`` (:attr:`imu_rate_delivered_hz`), ``clock_offset_s`` (local − FC time, of the
-        lower envelope), ``clock_source`` (``timesync`` | ``envelope``: which map stamps the
-        FC's measurements now), ``timesync`` (``TimeSync.health``: ``converged``, ``offset_s``
-        as ``clock_offset_s``, ``skew_ppm``, ``rtt_ms_median``/``rtt_ms_p99`` ...), ``signing`` (frames
-        signed and verified), ``forward`` (``Forwarder.health``, None without endpoints),
-        ``counters``, ``messages`` (valid frames by name)."""
+        ``imu_rate_delivered_hz`` (:attr:`imu_rate_delivered_hz`), ``clock_offset_s`` (local −
+        FC time, of the lower envelope), ``clock_source`` (``timesync`` | ``envelope``: which
+        map stamps the FC's measurements now), ``timesync`` (``TimeSync.health``:
+        ``converged``, ``offset_s`` as ``clock_offset_s``, ``skew_ppm``, ``rtt_ms_median`` /
+        ``rtt_ms_p99`` ...), ``signing`` (frames signed and verified), ``forward``
+        (``Forwarder.health``, None without endpoints), ``counters``, ``messages`` (valid
+        frames by name)."""
         now = self._clock()
         status, last_hb, last_data = self._status, self._last_heartbeat_t, self._last_data_t
         if self._conn is None:
