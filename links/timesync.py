@@ -26,6 +26,7 @@ import numpy as np
 from .clockmap import ClockMap, ClockMapConfig
 
 _NS = 1e-9
+_LEAD_PERCENTILE = 98.0
 
 
 @dataclass(frozen=True)
@@ -61,6 +62,7 @@ class TimeSync:
         self._accepted = 0  # since the last reset
         self._deviating = 0
         self._fit: tuple[float, float, float] | None = None  # (t_ref, offset at t_ref, slope)
+        self._lead = 0.0  # upper percentile of the fit's residuals (s)
 
     @property
     def converged(self) -> bool:
@@ -74,12 +76,18 @@ class TimeSync:
         return a + b * (t - t_ref)
 
     def to_local(self, fc_time: float) -> float | None:
-        """Local time of FC time ``fc_time`` (s), from the fit; None before the first sample."""
+        """Local time of an FC time stamp ``fc_time`` (s); None before the first sample.
+
+        The fit moved up by the 98th percentile of its residuals: an FC that reads its
+        clock in steps (PX4 SITL: 4 ms lockstep ticks) answers with the start of the
+        current tick, 0-4 ms before the true time, and stamps its samples with tick starts
+        too, so the mean fit would place every sample ~2 ms late (after its own arrival).
+        With a continuous FC clock the residuals are the legs' asymmetry (~0.1 ms)."""
         if self._fit is None:
             return None
         t_ref, a, b = self._fit
-        # fc = local + a + b (local − t_ref), solved for local.
-        return (fc_time - a + b * t_ref) / (1.0 + b)
+        # fc = local + a + lead + b (local − t_ref), solved for local.
+        return (fc_time - a - self._lead + b * t_ref) / (1.0 + b)
 
     def reset(self) -> None:
         if self._samples:
@@ -87,6 +95,7 @@ class TimeSync:
         self._samples.clear()
         self._accepted = self._deviating = 0
         self._fit = None
+        self._lead = 0.0
 
     def on_response(self, t: float, tc1_ns: int, ts1_ns: int) -> bool:
         """An FC answer (``tc1`` its time, ``ts1`` our request's time, ns) that arrived at local
@@ -124,11 +133,13 @@ class TimeSync:
         else:
             a, b = float(np.mean(doff)), 0.0
         self._fit = (float(t_ref), float(off_ref + a), float(b))
+        self._lead = float(np.percentile(doff - (a + b * dt), _LEAD_PERCENTILE)) if len(low) >= 3 else 0.0
 
     def health(self) -> dict:
         """``converged``, ``offset_s`` (at the newest sample: local time = FC time + offset_s,
         the sign of ``ClockMap.offset``; :meth:`offset_at` is FC − local, PX4's sign),
-        ``skew_ppm`` (FC clock rate − local clock rate, parts per million), ``samples`` (in the fit window), ``rtt_ms_median`` /
+        ``skew_ppm`` (FC clock rate − local clock rate, parts per million), ``stamp_lead_ms``
+        (how much earlier than the mean fit :meth:`to_local` places FC stamps), ``samples`` (in the fit window), ``rtt_ms_median`` /
         ``rtt_ms_p99`` (over the last 256 answers), ``counters``."""
         rtt = np.asarray(self._rtts) * 1e3
         fit = self._fit
@@ -136,6 +147,7 @@ class TimeSync:
             "converged": self.converged,
             "offset_s": None if fit is None else -fit[1],
             "skew_ppm": None if fit is None else fit[2] * 1e6,
+            "stamp_lead_ms": self._lead * 1e3,
             "samples": len(self._samples),
             "rtt_ms_median": float(np.median(rtt)) if len(rtt) else None,
             "rtt_ms_p99": float(np.percentile(rtt, 99)) if len(rtt) else None,

@@ -46,7 +46,8 @@ def test_offset_and_skew_from_noisy_exchanges():
         assert ts.converged == (k + 1 - (k + 7) // 10 >= 20)
     t = t0 + 10.0
     assert ts.offset_at(t) == pytest.approx(-500.0 + skew * 10.0, abs=2e-4)
-    assert ts.to_local(t + ts.offset_at(t)) == pytest.approx(t, abs=1e-9)
+    # Stamps are mapped to the earliest time the answers allow: at most the legs' asymmetry earlier.
+    assert 0.0 <= t - ts.to_local(t + ts.offset_at(t)) < 1e-3
     h = ts.health()
     assert h["skew_ppm"] == pytest.approx(skew * 1e6, rel=0.05)
     assert h["counters"]["rtt_rejected"] == 10 and h["counters"]["responses"] == 100
