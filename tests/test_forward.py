@@ -176,6 +176,31 @@ def test_fc_frames_reach_udp_and_tcp_ground_stations():
         fwd.stop()
 
 
+def test_tcp_client_endpoint_connects_out_and_reconnects():
+    """``tcp://`` connects out to a ground station's server, gets the FC's frames, and
+    connects again after the server dropped it."""
+    server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    server.bind(("127.0.0.1", 0))
+    server.listen(1)
+    server.settimeout(5.0)
+    fwd = Forwarder(ForwardConfig(endpoints=(f"tcp://127.0.0.1:{server.getsockname()[1]}",), reconnect_s=0.1),
+                    lambda f: True, lambda: False)
+    fwd.start()
+    try:
+        hb = pack(mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3), system=1, component=1)
+        for _ in range(2):
+            conn, _ = server.accept()
+            conn.settimeout(2.0)
+            assert wait_for(lambda: fwd.health()["counters"]["peers"] == 1)
+            fwd.from_fc([hb])
+            assert conn.recv(2048) == hb
+            conn.close()  # the forwarder notices on its next read and connects again
+            assert wait_for(lambda: fwd.health()["counters"]["peers"] == 0)
+    finally:
+        fwd.stop()
+        server.close()
+
+
 def test_a_port_in_use_stops_the_start_and_a_forwarder_restarts():
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
         taken.bind(("127.0.0.1", 0))
