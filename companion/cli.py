@@ -118,6 +118,10 @@ def build_parser() -> argparse.ArgumentParser:
     add_vehicle_arguments(p)
     p.add_argument("--keep", type=Path, default=None, metavar="DIR", help="keep the run's files (recording, truth) here")
     p.add_argument("--timeout", type=float, default=None, help="give up after this many seconds")
+    p.add_argument("--autopilot", choices=("virtual", "px4"), default="virtual",
+                   help="the vehicle: the project's virtual one, or the real PX4 SITL + SIH")
+    p.add_argument("--px4", type=Path, default=None, metavar="DIR",
+                   help="PX4 SITL build for --autopilot px4 (default ../shared/px4-sitl)")
     p.add_argument("--json", action="store_true")
 
     p = sub.add_parser("inspect", help="summary of a capture: NMEA log, MAVLink tlog, recording")
@@ -266,6 +270,10 @@ def main(argv: list[str] | None = None) -> int:
             print(to_json(summary) if args.json else sweep.sweep_table(summary, plan))
         elif args.command == "run":
             return _run(args)
+        elif args.command == "sitl" and args.autopilot == "px4":
+            from .px4_loopback import run_px4_command
+
+            return run_px4_command(args)
         elif args.command == "sitl":
             from .loopback import run_sitl_command
 
