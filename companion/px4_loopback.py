@@ -22,7 +22,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from offboard import export_csv, make_trajectory
+from offboard import export_csv
 from sitl.px4_bridge import Px4Bridge, Px4BridgeConfig
 from sitl.px4_sitl import Px4NotFound, Px4Sitl, px4_files
 from sitl.virtual import DeviceFault
@@ -41,6 +41,9 @@ TRAJECTORY_OVERRIDES: dict[tuple[str, int], dict] = {
     # SIH spawns facing north (ENU yaw +90°); the library's hover and line face east.
     ("hover", 1): {"yaw": math.pi / 2},
     ("line", 1): {"yaw": math.pi / 2},
+    # What the SIH airframe can fly: 20 N on 1 kg (planned to 87.5 % of it, as the library
+    # plans the default airframe) leaves ~10 m/s² horizontally; 72 s for the full track.
+    ("race", 1): {"v_max": 5.0, "a_max": 4.0, "thrust_max": 17.5},
 }
 """Per (trajectory, mode): what ``--autopilot px4`` changes by default."""
 
@@ -50,14 +53,15 @@ class Px4Loopback(Loopback):
     ``start_vehicle`` (PX4 and the bridge), ``start_service``, ``stop``, ``result``.
 
     ``overrides``: ``make_trajectory`` overrides (default ``TRAJECTORY_OVERRIDES``);
-    ``faults``: device faults of the bridge; ``signing``: the service signs what it sends
+    ``faults``: device faults of the bridge; ``px4_params``: PX4 parameters set before
+    the flight (default: PX4's own defaults); ``signing``: the service signs what it sends
     with a fresh key (this PX4 build verifies nothing and signs nothing: see README)."""
 
     def __init__(self, trajectory_name: str, mode: int, run: LoopbackRun, *, px4_dir: Path = PX4_DIR,
                  seed: int = 0, delay: float = 0.0, noise: list[str] = (), overrides: dict | None = None,
                  service_overrides: dict[str, dict] | None = None, faults: list[DeviceFault] = (),
-                 signing: bool = False):
-        from .experiments import load_settings
+                 signing: bool = False, px4_params: dict[str, float] | None = None):
+        from .experiments import load_settings, make_trajectory
         from .loopback import load_virtual_config
 
         px4_files(px4_dir)  # missing files stop here, named
@@ -68,7 +72,7 @@ class Px4Loopback(Loopback):
         self.vehicle = self.service = None
         self._logs: list = []
         self.wall0 = time.monotonic()
-        self.px4 = Px4Sitl(px4_dir, run.directory / "px4")
+        self.px4 = Px4Sitl(px4_dir, run.directory / "px4", params=px4_params)
         sim = load_settings(sim_overrides=list(noise) + [f"gnss.latency={delay}"]).sim
         start = self.trajectory.sample(0.0)
         self.bridge_config = Px4BridgeConfig(
@@ -87,7 +91,7 @@ class Px4Loopback(Loopback):
         then the service's configuration, which needs the frame's origin."""
         self.bridge = Px4Bridge(self._sim.gnss, self._sim.mag, self.bridge_config)
         self.bridge.start()
-        self.px4.start()
+        self.px4.start(timeout)
         self.px4.wait_ready(timeout)
         lat, lon, h = self.bridge.wait_origin(timeout)
         export_csv(self.trajectory, self._trajectory_file)

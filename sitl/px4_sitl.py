@@ -98,7 +98,9 @@ def free_instance() -> int:
 
 def _link_bin(source_bin: Path, binary: Path, target: Path) -> None:
     """``target`` with ``px4`` → the binary and every ``px4-NAME`` → ``px4``."""
-    target.mkdir(parents=True, exist_ok=True)
+    if target.exists():
+        return
+    target.mkdir(parents=True)
     (target / "px4").symlink_to(binary.resolve())
     for entry in source_bin.iterdir():
         name = entry.name
@@ -110,24 +112,48 @@ def _link_bin(source_bin: Path, binary: Path, target: Path) -> None:
 
 
 class Px4Sitl:
-    """One PX4 SITL + SIH process in ``workdir`` (created, writable), output in ``log``."""
+    """One PX4 SITL + SIH process in ``workdir`` (created, writable), output in ``log``.
 
-    def __init__(self, directory: str | Path, workdir: str | Path, instance: int | None = None) -> None:
+    ``params``: PX4 parameters set before the flight. Some (IMU_INTEG_RATE) act only from
+    the next boot, so PX4 is booted once to set and save them, then booted again."""
+
+    def __init__(self, directory: str | Path, workdir: str | Path, instance: int | None = None,
+                 params: dict[str, float] | None = None) -> None:
         self.binary, self.etc = px4_files(directory)
         self.workdir = Path(workdir)
         self.ports = Px4Ports(free_instance() if instance is None else instance)
+        self.params = dict(params or {})
         self.log = self.workdir / "px4.log"
         self.proc: subprocess.Popen | None = None
+        self._bin = self.workdir / "bin"
 
-    def start(self) -> None:
+    def start(self, timeout: float = 60.0) -> None:
+        """Boot PX4 (twice with ``params``); returns at once, ``wait_ready`` waits."""
         self.workdir.mkdir(parents=True, exist_ok=True)
-        bin_dir = self.workdir / "bin"
-        _link_bin(self.binary.parent, self.binary, bin_dir)
+        _link_bin(self.binary.parent, self.binary, self._bin)
+        if self.params:
+            self._boot()
+            self.wait_ready(timeout)
+            for name, value in self.params.items():
+                self.shell("param", "set", name, str(value))
+            self.stop()  # PX4 saves the changed parameters on its way down
+        self._boot()
+
+    def shell(self, *command: str) -> str:
+        """A PX4 shell command (``px4-param show X`` ...) against this instance; its output."""
+        done = subprocess.run([str(self._bin / f"px4-{command[0]}"), "--instance", str(self.ports.instance),
+                               *command[1:]], cwd=self.workdir, capture_output=True, text=True, timeout=10.0)
+        if done.returncode != 0:
+            raise RuntimeError(f"PX4 command {' '.join(command)!r} failed: {done.stdout.strip()} {done.stderr.strip()}")
+        return done.stdout
+
+    def _boot(self) -> None:
         env = {**os.environ, "PX4_SIM_MODEL": "sihsim_quadx", "PX4_SIMULATOR": "sihsim",
-               "PATH": f"{bin_dir}{os.pathsep}{os.environ.get('PATH', '')}"}
+               "PATH": f"{self._bin}{os.pathsep}{os.environ.get('PATH', '')}"}
+        self._log_start = self.log.stat().st_size if self.log.exists() else 0
         with self.log.open("ab") as out:
             self.proc = subprocess.Popen(
-                [str(bin_dir / "px4"), "-i", str(self.ports.instance), "-d", str(self.etc), "-w", str(self.workdir)],
+                [str(self._bin / "px4"), "-i", str(self.ports.instance), "-d", str(self.etc), "-w", str(self.workdir)],
                 cwd=self.workdir, env=env, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
                 start_new_session=True)
 
@@ -135,8 +161,10 @@ class Px4Sitl:
         """Until PX4 prints ``READY_LINE``; RuntimeError if it exits first, TimeoutError."""
         deadline = time.monotonic() + timeout
         while True:
-            if READY_LINE in self.log.read_text(errors="replace"):
-                return
+            with self.log.open("rb") as f:
+                f.seek(self._log_start)
+                if READY_LINE.encode() in f.read():
+                    return
             if self.proc.poll() is not None:
                 raise RuntimeError(f"PX4 exited with {self.proc.returncode} before it was ready; see {self.log}")
             if time.monotonic() > deadline:

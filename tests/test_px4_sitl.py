@@ -1,0 +1,192 @@
+"""The service against the real PX4 flight stack: PX4 SITL + SIH from ``../shared/px4-sitl``
+(skipped without it), NMEA and magnetometer lines made from SIH's truth, on the loopback
+interface, each flight bounded in time. What is asserted is behaviour (the flight completes,
+PX4's own mode after a failsafe), never latency.
+
+The flights below fail today for a reason outside the loopback: PX4's rate loop lags the
+commanded body rates (~90 ms roll/pitch, ~190 ms yaw) and the MPC, which assumes they are
+flown at once, chatters and diverges within the first second of take-off (issue 11 item 3).
+They are xfail (not strict) until the MPC models that lag; the infrastructure tests pass.
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion.cli import main
+from companion.experiments import library_config, load_settings
+from companion.loopback import LoopbackRun
+from companion.px4_loopback import Px4Loopback, fly_px4_loopback
+from sitl.px4_bridge import Px4Bridge, Px4BridgeConfig
+from sitl.px4_sitl import Px4Sitl
+from sitl.virtual import DeviceFault
+
+PX4_DIR = Path(__file__).resolve().parents[2] / "shared" / "px4-sitl"
+
+needs_px4 = pytest.mark.skipif(not (PX4_DIR / "bin" / "px4").is_file(), reason=f"no PX4 SITL in {PX4_DIR}")
+
+MPC_LAG = pytest.mark.xfail(
+    strict=False, reason="the MPC does not model PX4's ~90/190 ms rate-loop lag yet: it diverges on take-off "
+                         "(issue 11 item 3)")
+
+# One lap of the race track (its first 7 gates) at what the SIH airframe can fly: 20 N on
+# 1 kg leaves ~10 m/s² of horizontal acceleration; 31 s.
+RACE_LAP = {"v_max": 5.0, "a_max": 4.0, "thrust_max": 17.5}
+
+
+def _flight(tmp_path, name: str, **kwargs) -> dict:
+    return fly_px4_loopback(name, 1, LoopbackRun(tmp_path), px4_dir=PX4_DIR, **kwargs)
+
+
+def _landed_disarmed(run_directory: Path) -> bool:
+    """PX4 disarmed on the ground at the end, as its HEARTBEAT and SIH's truth say."""
+    truth = np.load(run_directory / "truth.npz")
+    return not truth["armed"][-1] and truth["p"][-1, 2] < 0.1
+
+
+def test_missing_px4_is_a_clear_error(tmp_path, capsys):
+    assert main(["sitl", "--autopilot", "px4", "--px4", str(tmp_path / "nowhere")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(tmp_path / "nowhere" / "bin" / "px4") in err[0]
+
+
+@needs_px4
+def test_bridge_streams_truth_and_devices(tmp_path):
+    """PX4 boots in a temp dir, the bridge gets SIH truth at the requested rate and puts
+    the spawn point where it was told, and NMEA and $PCMAG lines come out of the ptys."""
+    import serial
+
+    px4 = Px4Sitl(PX4_DIR, tmp_path / "px4")
+    sim = load_settings().sim
+    bridge = Px4Bridge(sim.gnss, sim.mag, Px4BridgeConfig(
+        gnss_pty=str(tmp_path / "gnss"), mag_pty=str(tmp_path / "mag"), display_port=px4.ports.display_remote,
+        px4_port=px4.ports.display_local, spawn_xy=(5.0, -2.0), truth_out=str(tmp_path / "truth.npz")))
+    bridge.start()
+    try:
+        px4.start()
+        px4.wait_ready(60.0)
+        bridge.wait_origin(10.0)
+        with serial.Serial(str(tmp_path / "gnss"), timeout=0.1) as gnss, \
+                serial.Serial(str(tmp_path / "mag"), timeout=0.1) as mag:
+            deadline = time.monotonic() + 3.0
+            got = b""
+            while time.monotonic() < deadline and (b"GGA" not in got or b"$PCMAG" not in got):
+                got += gnss.read(4096) + mag.read(4096)
+        assert b"GGA" in got and b"$PCMAG" in got
+    finally:
+        assert px4.stop() is not None
+        summary = bridge.stop()
+    assert px4.proc.poll() is not None
+    assert summary["truth_rate_hz"] >= 50.0
+    truth = np.load(tmp_path / "truth.npz")
+    p, q = truth["p"][-1], truth["q"][-1]
+    np.testing.assert_allclose(p, [5.0, -2.0, 0.0], atol=0.05)
+    yaw = np.degrees(np.arctan2(2 * (q[0] * q[3] + q[1] * q[2]), 1 - 2 * (q[2] ** 2 + q[3] ** 2)))
+    assert abs(yaw - 90.0) < 5.0  # SIH spawns facing north
+    assert not truth["armed"].any()
+    assert any(e["event"] == "mode" for e in summary["events"])
+
+
+@needs_px4
+@pytest.mark.slow
+@MPC_LAG
+def test_hover_completes(tmp_path):
+    result = _flight(tmp_path, "hover", timeout=120.0)
+    assert result["completed"], (result["phase"], result["failsafe_reason"], result["px4_modes"])
+    assert not result["crashed"]
+    assert result["tracking_position3d_rmse_m"] < 0.1
+    assert _landed_disarmed(tmp_path)
+
+
+@needs_px4
+@pytest.mark.slow
+@MPC_LAG
+def test_line_completes(tmp_path):
+    result = _flight(tmp_path, "line", timeout=120.0)
+    assert result["completed"], (result["phase"], result["failsafe_reason"], result["px4_modes"])
+    assert not result["crashed"]
+    assert result["tracking_position3d_rmse_m"] < 0.2
+    assert _landed_disarmed(tmp_path)
+
+
+@needs_px4
+@pytest.mark.slow
+@MPC_LAG
+def test_race_lap_slowed_completes(tmp_path):
+    gates = library_config().race.gates[:7]
+    result = _flight(tmp_path, "race", overrides={**RACE_LAP, "gates": gates}, timeout=150.0)
+    assert result["completed"], (result["phase"], result["failsafe_reason"], result["px4_modes"])
+    assert not result["crashed"]
+    assert _landed_disarmed(tmp_path)
+
+
+@needs_px4
+@pytest.mark.slow
+def test_signing_on_refuses_an_fc_that_does_not_sign(tmp_path):
+    """With a key the service signs what it sends and accepts only signed frames. This PX4
+    build has no MAVLink signing (no SETUP_SIGNING, nothing it sends is signed), so the
+    service must never take it for a connected FC: no arming, the frames counted unsigned."""
+    loop = Px4Loopback("hover", 1, LoopbackRun(tmp_path), px4_dir=PX4_DIR, signing=True)
+    try:
+        loop.start_vehicle()
+        loop.start_service()
+        time.sleep(15.0)
+    finally:
+        loop.stop()
+    events = loop.vehicle_summary()["events"]
+    assert not any(e["event"] == "arm" for e in events)
+    status = json.loads(loop.run.summary.read_text())
+    fc = status["links"]["fc"]
+    assert fc["counters"]["unsigned"] > 100
+    assert fc["heartbeat_age_s"] is None and not fc["messages"]  # no PX4 frame was taken
+    assert status["phase"] == "waiting"
+
+
+def _modes_after(events: list[dict], t: float) -> list[str]:
+    return [f"{e['main']}.{e['sub']}" if e["sub"] else e["main"] for e in events if e["event"] == "mode" and e["t"] > t]
+
+
+@needs_px4
+@pytest.mark.slow
+@MPC_LAG
+def test_gnss_outage_hands_px4_a_hold(tmp_path):
+    """The RTK receiver unplugged 4 s after arming for longer than the GNSS timeout: the
+    service fails safe to the FC's position hold, and PX4 says it is in AUTO.LOITER."""
+    result = _flight(tmp_path, "hover", timeout=90.0,
+                     faults=[DeviceFault(device="gnss", at_s=4.0, duration_s=6.0, after_arm=True)])
+    events = json.loads((tmp_path / "truth.json").read_text())["events"]
+    unplugged = next(e["t"] for e in events if e["event"] == "unplug")
+    assert "GNSS" in (result["failsafe_reason"] or "")
+    assert "AUTO.LOITER" in _modes_after(events, unplugged)
+
+
+@needs_px4
+@pytest.mark.slow
+@MPC_LAG
+def test_offboard_loss_is_px4s_failsafe(tmp_path):
+    """The service killed 3 s into the flight: PX4's own offboard-loss failsafe (COM_OF_LOSS_T
+    1 s) takes the vehicle out of OFFBOARD and brings it down disarmed."""
+    loop = Px4Loopback("hover", 1, LoopbackRun(tmp_path), px4_dir=PX4_DIR)
+    try:
+        loop.start_vehicle()
+        loop.start_service()
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline and not any(
+                e["event"] == "mode" and e["main"] == "OFFBOARD" for e in list(loop.bridge.events)):
+            time.sleep(0.05)
+        time.sleep(3.0)
+        assert loop.service.poll() is None, "the service ended before the offboard link could be cut"
+        loop.service.kill()
+        killed = time.monotonic()
+        time.sleep(15.0)
+    finally:
+        loop.stop()
+    events = loop.vehicle_summary()["events"]
+    after = _modes_after(events, killed)
+    assert after and after[0] != "OFFBOARD"
+    assert any(e["event"] == "disarm" and e["t"] > killed for e in events)
+    assert not any(e["event"] == "crash" for e in events)
