@@ -146,8 +146,9 @@ def test_signing_on_refuses_an_fc_that_does_not_sign(tmp_path):
     assert status["phase"] == "waiting"
 
 
-def _modes_after(events: list[dict], t: float) -> list[str]:
-    return [f"{e['main']}.{e['sub']}" if e["sub"] else e["main"] for e in events if e["event"] == "mode" and e["t"] > t]
+def _modes(events: list[dict]) -> list[tuple[float, str]]:
+    """PX4's mode changes (t, "MAIN.SUB") as the bridge saw its HEARTBEAT."""
+    return [(e["t"], f"{e['main']}.{e['sub']}" if e["sub"] else e["main"]) for e in events if e["event"] == "mode"]
 
 
 @needs_px4
@@ -161,32 +162,34 @@ def test_gnss_outage_hands_px4_a_hold(tmp_path):
     events = json.loads((tmp_path / "truth.json").read_text())["events"]
     unplugged = next(e["t"] for e in events if e["event"] == "unplug")
     assert "GNSS" in (result["failsafe_reason"] or "")
-    assert "AUTO.LOITER" in _modes_after(events, unplugged)
+    assert "AUTO.LOITER" in [m for t, m in _modes(events) if t > unplugged]
 
 
 @needs_px4
 @pytest.mark.slow
-@MPC_LAG
 def test_offboard_loss_is_px4s_failsafe(tmp_path):
-    """The service killed 3 s into the flight: PX4's own offboard-loss failsafe (COM_OF_LOSS_T
-    1 s) takes the vehicle out of OFFBOARD and brings it down disarmed."""
+    """The service killed as it starts the take-off (offboard setpoints stop): PX4's own
+    offboard-loss failsafe (COM_OF_LOSS_T 1 s) takes the vehicle out of OFFBOARD into one
+    of its failsafe modes (with no RC and COM_OBL_RC_ACT 0 this build picks AUTO.RTL)."""
     loop = Px4Loopback("hover", 1, LoopbackRun(tmp_path), px4_dir=PX4_DIR)
+    log = tmp_path / "service.log"
     try:
         loop.start_vehicle()
         loop.start_service()
-        deadline = time.monotonic() + 60.0
-        while time.monotonic() < deadline and not any(
-                e["event"] == "mode" and e["main"] == "OFFBOARD" for e in list(loop.bridge.events)):
-            time.sleep(0.05)
-        time.sleep(3.0)
-        assert loop.service.poll() is None, "the service ended before the offboard link could be cut"
+        deadline = time.monotonic() + 90.0
+        while time.monotonic() < deadline and loop.service.poll() is None and "takeoff" not in log.read_text():
+            time.sleep(0.02)
+        assert loop.service.poll() is None, "the service ended before the take-off"
         loop.service.kill()
         killed = time.monotonic()
-        time.sleep(15.0)
+        time.sleep(6.0)
     finally:
         loop.stop()
     events = loop.vehicle_summary()["events"]
-    after = _modes_after(events, killed)
-    assert after and after[0] != "OFFBOARD"
-    assert any(e["event"] == "disarm" and e["t"] > killed for e in events)
+    before = [m for t, m in _modes(events) if t <= killed]
+    after = [(t - killed, m) for t, m in _modes(events) if t > killed]
+    assert before[-1] == "OFFBOARD"
+    assert after and after[0][1] in ("AUTO.RTL", "AUTO.LAND", "AUTO.LOITER")
+    # COM_OF_LOSS_T plus PX4's 1 Hz HEARTBEAT, and the time the service needed to die.
+    assert after[0][0] < 1.0 + 2.5
     assert not any(e["event"] == "crash" for e in events)
