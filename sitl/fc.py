@@ -102,8 +102,9 @@ class FcConfig:
     gyro_noise: float = field(default=np.radians(1.0) * np.sqrt(2.5), metadata={"range": (0.0, 5.0), "unit": "rad/s"})
     # COM_OF_LOSS_T: setpoint silence after which offboard is lost.
     offboard_loss_timeout: float = field(default=0.5, metadata={"range": (0.01, 60.0), "unit": "s"})
-    # PX4 accepts offboard only after the setpoint stream has lived this long.
-    offboard_entry_time: float = field(default=1.0, metadata={"range": (0.0, 60.0), "unit": "s"})
+    # Offboard is accepted only after the setpoint stream has lived this long; PX4 (main
+    # 2026-03, measured) needs just one setpoint within COM_OF_LOSS_T: 0.
+    offboard_entry_time: float = field(default=0.0, metadata={"range": (0.0, 60.0), "unit": "s"})
     level_p: float = field(default=8.0, metadata={"range": (0.1, 100.0), "unit": "1/s"})
     land_speed: float = field(default=0.5, metadata={"range": (0.05, 5.0), "unit": "m/s"})
     vz_p: float = field(default=4.0, metadata={"range": (0.0, 100.0), "unit": "1/s"})

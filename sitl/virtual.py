@@ -23,9 +23,11 @@ GLOBAL_POSITION_INT are the simulator's ground truth standing in for PX4's own E
 
 Commands (COMMAND_LONG and COMMAND_INT, each ACKed): ARM_DISARM (arming checks: on the
 ground, level, not crashed, sensors ready ``arm_ready_s`` after boot; 21196 forces),
-DO_SET_MODE (PX4 custom modes: OFFBOARD only while the FC's entry rule holds — a setpoint
-stream alive for ``offboard_entry_time`` — AUTO.LOITER = hold, AUTO.LAND = land,
-AUTO.TAKEOFF; manual modes are refused as PX4 refuses them without RC), NAV_LAND,
+DO_SET_MODE (PX4 custom modes: OFFBOARD only while the FC's entry rule holds — PX4's: a
+setpoint received within COM_OF_LOSS_T, with ``offboard_entry_time`` 0 — AUTO.LOITER =
+hold, AUTO.LAND = land, AUTO.TAKEOFF; manual modes are refused, as armed PX4 refuses them
+without RC; acknowledged twice as PX4 does, ACCEPTED on receipt, then the outcome),
+NAV_LAND (every one accepted and logged, a repeat while landing changes nothing),
 NAV_TAKEOFF, SET/GET_MESSAGE_INTERVAL, REQUEST_MESSAGE, REQUEST_AUTOPILOT_CAPABILITIES;
 anything else UNSUPPORTED. SET_ATTITUDE_TARGET with body rates and thrust drives the FC;
 a few read-only parameters answer PARAM_REQUEST_LIST/READ; TIMESYNC is answered. The
@@ -689,8 +691,10 @@ class VirtualVehicle:
                 rejected = self.counters["commands_rejected"]
                 rejected[command] = rejected.get(command, 0) + 1
         bucket[command] = bucket.get(command, 0) + 1
-        link.queue(mavlink.MAVLink_command_ack_message(command, result, 0, 0, msg.get_srcSystem(),
-                                                       msg.get_srcComponent()))
+        acks = (mavlink.MAV_RESULT_ACCEPTED, result) if command == mavlink.MAV_CMD_DO_SET_MODE else (result,)
+        for ack in acks:
+            link.queue(mavlink.MAVLink_command_ack_message(command, ack, 0, 0, msg.get_srcSystem(),
+                                                           msg.get_srcComponent()))
         for followup in followups:
             link.queue(followup)
 
@@ -735,7 +739,12 @@ class VirtualVehicle:
         return mavlink.MAV_RESULT_ACCEPTED, []
 
     def _cmd_land(self, link, p) -> tuple[int, list]:
-        self.sim.fc.request_land()
+        # PX4 accepts every NAV_LAND, armed or not, and logs "Landing at current position"
+        # for each; a repeat while landing changes nothing (the FC's failsafe flag stays).
+        repeat = self.sim.fc.mode == FcMode.LAND
+        if not repeat:
+            self.sim.fc.request_land()
+        self._event("land_command", repeat=repeat)
         return mavlink.MAV_RESULT_ACCEPTED, []
 
     def _cmd_takeoff(self, link, p) -> tuple[int, list]:

@@ -65,9 +65,9 @@ def test_mavsdk_arms_flies_offboard_and_lands():
 
         action.arm()
         _until(telemetry.armed, 3.0, "armed")
+        # What MAVSDK's offboard example does: one setpoint, then start. PX4 accepts that
+        # (one setpoint within COM_OF_LOSS_T); so must the virtual vehicle.
         offboard.set_attitude_rate(AttitudeRate(0.0, 0.0, 0.0, hover_throttle(sim) + 0.1))
-        # The FC accepts offboard once the setpoint stream has lived offboard_entry_time.
-        time.sleep(sim.fc.offboard_entry_time + 0.2)
         offboard.start()
         _until(lambda: telemetry.flight_mode() == FlightMode.OFFBOARD, 3.0, "offboard mode")
         _until(lambda: telemetry.position().relative_altitude_m > 1.0, 8.0, "a climb above 1 m")
@@ -76,7 +76,9 @@ def test_mavsdk_arms_flies_offboard_and_lands():
         action.land()
         _until(lambda: telemetry.flight_mode() == FlightMode.LAND, 3.0, "land mode")
         _until(lambda: not telemetry.armed(), 15.0, "disarm after landing")
-        assert telemetry.landed_state() == LandedState.ON_GROUND
+        # HEARTBEAT and EXTENDED_SYS_STATE are separate messages: the landed state may come
+        # a few ms after the disarm.
+        _until(lambda: telemetry.landed_state() == LandedState.ON_GROUND, 1.0, "landed state on the ground")
         assert telemetry.position().relative_altitude_m == pytest.approx(0.0, abs=0.05)
     finally:
         sdk.destroy()

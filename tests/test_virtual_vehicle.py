@@ -32,19 +32,21 @@ from sitl.virtual import DeviceFault, VirtualVehicle, VirtualVehicleConfig
 from sitl.virtual_mavlink import MavlinkPortConfig, Px4AutoMode, Px4MainMode
 
 ROOT = Path(__file__).resolve().parents[1]
+PX4_DIR = ROOT.parent / "shared" / "px4-sitl"
 
 
 class Client:
     """A MAVLink peer on its own loopback UDP port (what a companion or GCS would be)."""
 
-    def __init__(self) -> None:
+    def __init__(self, port: int = 0) -> None:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", 0))
+        self.sock.bind(("127.0.0.1", port))
         self.sock.settimeout(0.05)
         self.port = self.sock.getsockname()[1]
         self.mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=mavlink.MAV_COMP_ID_ONBOARD_COMPUTER)
         self.mav.robust_parsing = True
         self.vehicle_addr: tuple[str, int] | None = None
+        self.target_system = 1
         self.setpoint: tuple[float, float, float, float] | None = None
         self._last_setpoint = 0.0
         self.backlog: collections.deque = collections.deque()
@@ -59,7 +61,7 @@ class Client:
         if self.setpoint is not None and now - self._last_setpoint >= 0.02:
             roll, pitch, yaw, thrust = self.setpoint
             self.send(mavlink.MAVLink_set_attitude_target_message(
-                0, 1, 1, mavlink.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE, [1.0, 0.0, 0.0, 0.0],
+                0, self.target_system, 1, mavlink.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE, [1.0, 0.0, 0.0, 0.0],
                 roll, pitch, yaw, thrust))
             self._last_setpoint = now
         try:
@@ -89,10 +91,22 @@ class Client:
                 raise AssertionError(f"no {kind} matching within {timeout} s")
             self.backlog.extend(self.poll())
 
-    def command(self, command: int, *params: float, timeout: float = 3.0) -> int:
+    def command_acks(self, command: int, *params: float, timeout: float = 3.0) -> list[int]:
+        """The results of the COMMAND_ACKs for one command, the first within ``timeout``:
+        PX4 acknowledges DO_SET_MODE twice (the second within ~10 ms: waited for 0.2 s)."""
         p = list(params) + [0.0] * (7 - len(params))
-        self.send(mavlink.MAVLink_command_long_message(1, 1, command, 0, *p))
-        return self.wait("COMMAND_ACK", timeout, lambda m: m.command == command).result
+        self.send(mavlink.MAVLink_command_long_message(self.target_system, 1, command, 0, *p))
+        results = [self.wait("COMMAND_ACK", timeout, lambda m: m.command == command).result]
+        if command == mavlink.MAV_CMD_DO_SET_MODE:
+            try:
+                results.append(self.wait("COMMAND_ACK", 0.2, lambda m: m.command == command).result)
+            except AssertionError:
+                pass
+        return results
+
+    def command(self, command: int, *params: float, timeout: float = 3.0) -> int:
+        """The outcome of a command: its last acknowledgement."""
+        return self.command_acks(command, *params, timeout=timeout)[-1]
 
     def close(self) -> None:
         self.sock.close()
@@ -228,15 +242,65 @@ def test_offboard_needs_a_setpoint_stream(fly_vehicle):
     custom = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
     assert client.command(set_mode, custom, Px4MainMode.OFFBOARD) == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
     client.setpoint = (0.0, 0.0, 0.0, 0.0)
-    client.collect(0.3)
-    # Streaming, but not yet for offboard_entry_time (1 s).
-    assert client.command(set_mode, custom, Px4MainMode.OFFBOARD) == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
-    client.collect(1.0)
+    client.collect(0.1)
     assert client.command(set_mode, custom, Px4MainMode.OFFBOARD) == mavlink.MAV_RESULT_ACCEPTED
     client.wait("HEARTBEAT", cond=lambda m: px4_mode_name(m.custom_mode) == "OFFBOARD")
     assert client.command(set_mode, custom, Px4MainMode.POSCTL) == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
     assert client.command(set_mode, custom, Px4MainMode.AUTO, Px4AutoMode.LOITER) == mavlink.MAV_RESULT_ACCEPTED
     assert vehicle.sim.fc.mode == FcMode.HOLD
+
+
+@pytest.fixture(params=["virtual", "px4"])
+def autopilot(request, fly_vehicle, tmp_path):
+    """(client, land_events) on the companion link of the virtual vehicle or of the real
+    PX4 SITL (skipped without ``../shared/px4-sitl``), armed on the ground in AUTO.LOITER;
+    ``land_events()``: how many NAV_LANDs the autopilot logged."""
+    if request.param == "virtual":
+        vehicle, client = fly_vehicle()
+        client.wait("SYS_STATUS", cond=lambda m: m.onboard_control_sensors_health & mavlink.MAV_SYS_STATUS_PREARM_CHECK)
+        assert client.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0) == mavlink.MAV_RESULT_ACCEPTED
+        yield client, lambda: sum(e["event"] == "land_command" for e in vehicle.events)
+        return
+    if not (PX4_DIR / "bin" / "px4").is_file():
+        pytest.skip(f"no PX4 SITL in {PX4_DIR}")
+    from sitl.px4_sitl import Px4Sitl
+
+    px4 = Px4Sitl(PX4_DIR, tmp_path / "px4")
+    client = Client(px4.ports.offboard_remote)
+    try:
+        px4.start()
+        px4.wait_ready(60.0)
+        beat = client.wait("HEARTBEAT", timeout=10.0, cond=lambda m: m.autopilot == mavlink.MAV_AUTOPILOT_PX4)
+        client.target_system = beat.get_srcSystem()
+        client.vehicle_addr = ("127.0.0.1", px4.ports.offboard_local)
+        assert client.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0) == mavlink.MAV_RESULT_ACCEPTED
+        yield client, lambda: px4.log.read_text().count("Landing at current position")
+    finally:
+        px4.stop()
+        client.close()
+
+
+def test_mode_commands_answered_as_px4_answers_them(autopilot):
+    """The same client against the virtual vehicle and the real PX4 (the reference, measured
+    on PX4 main 2026-03 SITL): DO_SET_MODE is acknowledged twice, ACCEPTED on receipt and
+    then the outcome; armed, OFFBOARD is refused without a setpoint and accepted after one
+    (an unmodified MAVSDK client sends one, then the command); every NAV_LAND is accepted
+    and logged, repeats included."""
+    client, land_events = autopilot
+    set_mode, custom = mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    assert client.command_acks(set_mode, custom, Px4MainMode.OFFBOARD) == [
+        mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_TEMPORARILY_REJECTED]
+    client.setpoint = (0.0, 0.0, 0.0, 0.0)
+    client.poll()  # exactly one setpoint, then the command
+    client.setpoint = None
+    assert client.command_acks(set_mode, custom, Px4MainMode.OFFBOARD) == [mavlink.MAV_RESULT_ACCEPTED] * 2
+    client.setpoint = (0.0, 0.0, 0.0, 0.0)
+    client.wait("HEARTBEAT", timeout=3.0, cond=lambda m: px4_mode_name(m.custom_mode) == "OFFBOARD")
+    client.setpoint = None
+    for _ in range(3):
+        assert client.command_acks(mavlink.MAV_CMD_NAV_LAND) == [mavlink.MAV_RESULT_ACCEPTED]
+    client.wait("HEARTBEAT", timeout=3.0, cond=lambda m: px4_mode_name(m.custom_mode) == "AUTO.LAND")
+    assert land_events() == 3
 
 
 def test_climb_then_offboard_loss_failsafe_lands_and_disarms(fly_vehicle, tmp_path):
