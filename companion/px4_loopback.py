@@ -23,9 +23,7 @@ import time
 from pathlib import Path
 
 from offboard import export_csv
-from sitl.px4_bridge import Px4Bridge, Px4BridgeConfig
-from sitl.px4_sitl import Px4NotFound, Px4Sitl, px4_files
-from sitl.virtual import DeviceFault
+from sitl import DeviceFault, Px4Bridge, Px4BridgeConfig, Px4NotFound, Px4Sitl, px4_files
 
 from .config import CONFIG_DIR
 from .loopback import Loopback, LoopbackRun, _stop, free_tcp_port, write_toml

@@ -13,6 +13,8 @@ from .vehicle import SimConfig, SimVehicle, TruthState, hover_throttle, lockstep
 from .world import GroundConfig, World
 from .virtual import DeviceFault, VirtualVehicle, VirtualVehicleConfig, add_vehicle_arguments, config_from_args, run_vehicle
 from .virtual_mavlink import MavlinkPortConfig, Px4AutoMode, Px4MainMode
+from .px4_bridge import Px4Bridge, Px4BridgeConfig
+from .px4_sitl import Px4NotFound, Px4Ports, Px4Sitl, px4_files
 
 __all__ = [
     "FcConfig", "FcMode", "FlightController",
@@ -24,4 +26,5 @@ __all__ = [
     "GroundConfig", "World",
     "DeviceFault", "VirtualVehicle", "VirtualVehicleConfig", "add_vehicle_arguments", "config_from_args",
     "run_vehicle", "MavlinkPortConfig", "Px4AutoMode", "Px4MainMode",
+    "Px4Bridge", "Px4BridgeConfig", "Px4NotFound", "Px4Ports", "Px4Sitl", "px4_files",
 ]

@@ -46,7 +46,7 @@ from links.frames import frd_to_flu, ned_to_enu, q_ned_frd_to_enu_flu
 from links.mag import AXES
 
 from .sensors import GnssConfig, GnssSensor, MagConfig, MagSensor
-from .virtual import DeviceFault
+from .virtual_config import DeviceFault
 from .virtual_mavlink import Px4AutoMode, Px4MainMode
 from .virtual_pty import PtyDevice
 from .world import ROW_SIZE, P, Q, V, W

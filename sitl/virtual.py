@@ -41,6 +41,13 @@ the key (unsigned, wrong key, replayed timestamp) is dropped and counted per lin
 such a COMMAND_LONG gets no ACK, such a SET_ATTITUDE_TARGET moves nothing. The vehicle's
 signing clock is ``utc_epoch_s`` plus the time since construction.
 
+The parts, by concern: ``virtual_config`` (this configuration, device faults, command-line
+options), ``virtual_commands`` (incoming MAVLink: setpoints, commands, parameters),
+``virtual_commander`` (what PX4's commander adds: modes, arming checks, auto-disarm,
+take-off), ``virtual_telemetry`` (outgoing messages and their streams), ``virtual_mavlink``
+(one PX4-like MAVLink instance on UDP), ``virtual_pty`` (the serial devices); this module
+holds the real-time loop, the truth log and the process entry.
+
 Truth for evaluation (t on this process's monotonic clock, shared with the service on
 Linux; p, v ENU, q body FLU → ENU) is recorded at ``truth_rate_hz`` and written with
 counters and events (arming, modes, failsafe, unplugging) when the vehicle stops.
@@ -56,122 +63,37 @@ import queue
 import selectors
 import shutil
 import signal
-import struct
 import sys
 import tempfile
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from estimator import AttitudeSample, GnssFix, ImuSample, MagSample
-from links import MagDecoderConfig, encode_gnss_epoch, encode_mag_line, px4_custom_mode
+from links import MagDecoderConfig, encode_gnss_epoch, encode_mag_line
 from links.fc_decoder import load_signing_key
-from links.frames import enu_to_ned, q_enu_flu_to_ned_frd
-from links.mag import AXES
 
-from .fc import SP_VZ, FcMode
 from .vehicle import SimConfig, SimVehicle
-from .virtual_mavlink import MavlinkInstance, MavlinkPortConfig, Px4AutoMode, Px4MainMode
+from .virtual_commander import CommanderMixin
+from .virtual_commands import CommandsMixin
+from .virtual_config import DEVICES, DeviceFault, VirtualVehicleConfig, add_vehicle_arguments, config_from_args
+from .virtual_mavlink import MavlinkInstance
 from .virtual_pty import PtyDevice
-from .world import P, Q, V
+from .virtual_telemetry import TelemetryMixin
 
-FORCE_MAGIC = 21196
-"""param2 of ARM_DISARM that skips the checks (PX4's forced arm / disarm)."""
-
-DEVICES = ("gnss", "mag")
+__all__ = ["DEVICES", "DeviceFault", "VirtualVehicle", "VirtualVehicleConfig", "add_vehicle_arguments",
+           "config_from_args", "describe", "main", "run_vehicle"]
 
 _EPS = 1e-9
 _LATENCY_RING = 1 << 16
 _TRUTH_COLUMNS = 13
-_TAKEOFF_GAIN = 2.0  # 1/s, climb rate per metre still to go (below the FC's vz loop, 4/s)
-_TAKEOFF_TOLERANCE = 0.05  # m
 
 
-@dataclass(frozen=True)
-class DeviceFault:
-    """``device`` unplugged at ``at_s`` (simulated time since start, or since the first
-    arming with ``after_arm``: mid-flight, whenever the flight starts) for ``duration_s``."""
-
-    device: str = field(default="gnss", metadata={"choices": DEVICES})
-    at_s: float = field(default=0.0, metadata={"range": (0.0, 1e6), "unit": "s"})
-    duration_s: float = field(default=1.0, metadata={"range": (0.0, 1e6), "unit": "s"})
-    after_arm: bool = False
-
-
-@dataclass(frozen=True)
-class VirtualVehicleConfig:
-    """The virtual vehicle's wires and the FC behaviour PX4 parameters would set.
-
-    ``gnss_pty`` / ``mag_pty``: symlink paths of the devices (None: in a fresh temporary
-    directory, removed at stop). ``start_position`` ENU m, ``start_yaw`` ENU rad (on the
-    ground for z = 0). ``utc_epoch_s``: UNIX UTC time of the simulation start, for the
-    NMEA epochs and SYSTEM_TIME (fixed, so a seed replays the same sentences).
-    ``mag_axes``: the magnetometer's mounting in ``MagDecoderConfig.axes`` terms (the sensor
-    axis, with sign, along body forward, left, up); the default is a chip mounted FRD, so a
-    companion must configure the same axes to read it.
-    ``truth_out``: .npz written at stop (with a .json of counters and events beside it);
-    ``status_out``: JSON with ports and pty paths written once the vehicle is up.
-    ``signing_key_file``: enforce MAVLink 2 signing with this key (module docstring; the
-    file as for ``links.FcLinkConfig.signing_key_file``: 32 raw bytes or 64 hex digits,
-    readable by the owner only, else the vehicle refuses to start).
-    """
-
-    companion: MavlinkPortConfig = field(default_factory=MavlinkPortConfig)
-    gcs: MavlinkPortConfig = field(
-        default_factory=lambda: MavlinkPortConfig(local_port=18570, remote_port=14550, profile="normal")
-    )
-    system_id: int = field(default=1, metadata={"range": (1, 255)})
-    component_id: int = field(default=1, metadata={"range": (1, 255)})
-    gnss_pty: str | None = None
-    mag_pty: str | None = None
-    start_position: tuple[float, float, float] = field(default=(0.0, 0.0, 0.0),
-                                                       metadata={"range": (-1e5, 1e5), "unit": "m"})
-    start_yaw: float = field(default=0.0, metadata={"range": (-math.pi, math.pi), "unit": "rad"})
-    seed: int = field(default=0, metadata={"range": (0, 2**63 - 1)})
-    utc_epoch_s: float = field(default=1717243200.0, metadata={"range": (0.0, 4e9), "unit": "s"})
-    gnss_talker: str = field(default="GN", metadata={"choices": ("GN", "GP")})
-    mag_axes: tuple[str, str, str] = field(default=("x", "-y", "-z"), metadata={"choices": AXES})
-    # The FC's estimator needs this long after boot before preflight checks pass.
-    arm_ready_s: float = field(default=2.0, metadata={"range": (0.0, 600.0), "unit": "s"})
-    arm_max_tilt: float = field(default=math.radians(20.0), metadata={"range": (0.0, math.pi), "unit": "rad"})
-    # COM_DISARM_LAND / COM_DISARM_PRFLT; 0 disables.
-    disarm_land_s: float = field(default=2.0, metadata={"range": (0.0, 600.0), "unit": "s"})
-    disarm_preflight_s: float = field(default=10.0, metadata={"range": (0.0, 600.0), "unit": "s"})
-    # MIS_TAKEOFF_ALT / MPC_TKO_SPEED.
-    takeoff_altitude: float = field(default=2.5, metadata={"range": (0.1, 100.0), "unit": "m"})
-    takeoff_speed: float = field(default=1.0, metadata={"range": (0.1, 10.0), "unit": "m/s"})
-    truth_out: str | None = None
-    status_out: str | None = None
-    truth_rate_hz: float = field(default=100.0, metadata={"range": (1.0, 1000.0), "unit": "Hz"})
-    # Longest sleep between two advances. The loop also wakes at every IMU arrival and on
-    # every datagram (a setpoint applies from the moment it is read), so one IMU period
-    # loses nothing and costs half the CPU of 1 ms.
-    step_s: float = field(default=0.0025, metadata={"range": (0.0002, 0.02), "unit": "s"})
-    faults: tuple[DeviceFault, ...] = ()
-    signing_key_file: str | None = None
-
-    def __post_init__(self) -> None:
-        MagDecoderConfig(axes=self.mag_axes)  # validates the axes
-
-
-def _int(value: float, default: int = -1) -> int:
-    """A command parameter as an integer (clients send NaN for "unused")."""
-    return int(value) if math.isfinite(value) else default
-
-
-def _as_param_float(value: float, param_type: int) -> float:
-    """PARAM_VALUE's float field: PX4 sends integers byte-wise (the int32's bits)."""
-    if param_type == mavlink.MAV_PARAM_TYPE_INT32:
-        return struct.unpack("<f", struct.pack("<i", int(value)))[0]
-    return float(value)
-
-
-class VirtualVehicle:
+class VirtualVehicle(CommandsMixin, CommanderMixin, TelemetryMixin):
     """World + FC + sensors paced to ``clock``, on MAVLink/UDP and two ptys.
 
     Sockets and ptys exist from construction (``ports``, ``pty_paths``); ``run`` is the
@@ -449,61 +371,6 @@ class VirtualVehicle:
             self._mag_seq += 1
             self.counters["mag_lines"] += 1
 
-    def _on_imu(self, arrival: float, m: ImuSample) -> None:
-        g, a = m.gyro, m.accel
-        self._gyro_frd = (float(g[0]), -float(g[1]), -float(g[2]))
-        msg = None
-        tolerance = 0.5 / self._imu_rate
-        for link in self._links:
-            if link.due(mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, m.t, tolerance):
-                if msg is None:
-                    gx, gy, gz = self._gyro_frd
-                    msg = mavlink.MAVLink_highres_imu_message(
-                        int(round(m.t * 1e6)), float(a[0]), -float(a[1]), -float(a[2]), gx, gy, gz,
-                        0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0b111111, 0,
-                    )
-                link.queue(msg)
-        if msg is not None:
-            self._imu_arrivals.append(arrival)
-
-    def _on_attitude(self, m: AttitudeSample) -> None:
-        """The FC's attitude estimate as ATTITUDE_QUATERNION and ATTITUDE (Euler ZYX), NED/FRD,
-        with the latest gyro sample as the rates."""
-        tolerance = 0.5 / self.sim_config.attitude.rate_hz
-        q = None
-        for msg_id in (mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, mavlink.MAVLINK_MSG_ID_ATTITUDE):
-            msg = None
-            for link in self._links:
-                if link.due(msg_id, m.t, tolerance):
-                    if msg is None:
-                        if q is None:
-                            q = q_enu_flu_to_ned_frd(m.q)
-                            q = -q if q[0] < 0.0 else q
-                        msg = self._attitude_message(msg_id, int(m.t * 1e3), q)
-                    link.queue(msg)
-
-    def _attitude_message(self, msg_id: int, boot_ms: int, q: np.ndarray):
-        w, x, y, z = (float(v) for v in q)
-        if msg_id == mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
-            return mavlink.MAVLink_attitude_quaternion_message(boot_ms, w, x, y, z, *self._gyro_frd)
-        roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
-        pitch = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
-        yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-        return mavlink.MAVLink_attitude_message(boot_ms, roll, pitch, yaw, *self._gyro_frd)
-
-    def _stream_state(self) -> None:
-        t = self.sim.t
-        if t < self._state_due:
-            return
-        for msg_id, build in self._state_streams:
-            msg = None
-            for link in self._links:
-                if link.due(msg_id, t):
-                    if msg is None:
-                        msg = build()
-                    link.queue(msg)
-        self._state_due = min(link.next_due(self._state_ids) for link in self._links)
-
     def _record_truth(self) -> None:
         if self._truth_n == self._truth.shape[0]:
             self._truth = np.concatenate([self._truth, np.empty_like(self._truth)])
@@ -513,393 +380,6 @@ class VirtualVehicle:
         row[11] = self.sim.fc.armed
         row[12] = int(self.sim.fc.mode)
         self._truth_n += 1
-
-    # ------------------------------------------------------------ FC supervision
-
-    def _px4_mode(self) -> tuple[int, int]:
-        mode = self.sim.fc.mode
-        if mode == FcMode.OFFBOARD:
-            return Px4MainMode.OFFBOARD, 0
-        if mode == FcMode.LAND:
-            return Px4MainMode.AUTO, Px4AutoMode.LAND
-        if self._takeoff_z is not None:
-            return Px4MainMode.AUTO, Px4AutoMode.TAKEOFF
-        return Px4MainMode.AUTO, Px4AutoMode.LOITER
-
-    def _event(self, kind: str, **detail) -> None:
-        self.events.append({"t": self._t0 + self.sim.t if self._t0 is not None else None,
-                            "sim_t": self.sim.t, "event": kind, **detail})
-
-    def _disarm(self, reason: str, force: bool = False) -> bool:
-        if not self.sim.fc.disarm(force=force):
-            return False
-        self._disarm_reason = reason
-        return True
-
-    def _supervise(self) -> None:
-        """Events and what PX4's commander adds to the FC model: auto-disarm, take-off."""
-        sim, fc, cfg = self.sim, self.sim.fc, self.config
-        t = sim.t
-        if sim.crashed and not self._crashed:
-            self._crashed = True
-            self._event("crash", position=sim.world.state[P].tolist())
-            self._disarm("crash", force=True)
-        on_ground = sim.world.on_ground
-        if fc.armed:
-            if not on_ground:
-                self._airborne = True
-                self._landed_since = None
-            elif self._landed_since is None:
-                self._landed_since = t
-            if self._airborne and on_ground and cfg.disarm_land_s > 0 and t - self._landed_since >= cfg.disarm_land_s:
-                self._disarm("landed")
-            elif not self._airborne and cfg.disarm_preflight_s > 0 and t - self._armed_at >= cfg.disarm_preflight_s:
-                self._disarm("no takeoff")
-        if self._takeoff_z is not None:
-            # PX4's position controller slows down into the take-off altitude; here a
-            # proportional climb rate for the FC's vertical-speed loop, then hold.
-            remaining = self._takeoff_z - sim.world.state[2]
-            if fc.mode != FcMode.HOLD or not fc.armed:
-                self._takeoff_z = None
-            elif remaining < _TAKEOFF_TOLERANCE:
-                fc.setpoint[SP_VZ] = 0.0
-                self._takeoff_z = None
-            else:
-                fc.setpoint[SP_VZ] = min(cfg.takeoff_speed, _TAKEOFF_GAIN * remaining)
-        if fc.armed != self._armed:
-            self._armed = fc.armed
-            if fc.armed:
-                self._event("arm")
-            else:
-                # The FC disarms by itself at touchdown in LAND.
-                self._event("disarm", reason=self._disarm_reason or "touchdown")
-            self._disarm_reason = None
-        if fc.failsafe and not self._failsafe:
-            self._event("failsafe", cause="offboard setpoints lost")
-        self._failsafe = fc.failsafe
-        mode = self._px4_mode()
-        if mode != self._mode:
-            self._mode = mode
-            self._event("mode", main=Px4MainMode(mode[0]).name, sub=Px4AutoMode(mode[1]).name if mode[1] else "")
-
-    def _arming_refusal(self) -> str | None:
-        sim = self.sim
-        if sim.crashed:
-            return "crashed"
-        if not sim.world.on_ground:
-            return "not landed"
-        _, x, y, _ = sim.world.state[Q]
-        if 1.0 - 2.0 * (x * x + y * y) < math.cos(self.config.arm_max_tilt):
-            return "not level"
-        if sim.t < self.config.arm_ready_s:
-            return "sensors not ready"
-        return None
-
-    def _schedule(self, faults: list[DeviceFault], t0: float) -> None:
-        self._faults = sorted(self._faults + [(t0 + f.at_s, "unplug", f.device) for f in faults]
-                              + [(t0 + f.at_s + f.duration_s, "replug", f.device) for f in faults])
-
-    def _arm(self) -> None:
-        sim = self.sim
-        sim.fc.arm()
-        self._schedule(self._faults_after_arm, sim.t)
-        self._faults_after_arm = []
-        self._armed_at = sim.t
-        self._airborne = False
-        self._landed_since = None
-        # PX4 sets home where it arms.
-        self._home_p = sim.world.state[P].copy()
-        self._home_lla = self._frame.to_geodetic(self._home_p)
-
-    def _start_takeoff(self, altitude_amsl: float) -> None:
-        """Climb at ``takeoff_speed`` in hold to the altitude (AMSL m, NaN: MIS_TAKEOFF_ALT
-        above home), then hold."""
-        if math.isfinite(altitude_amsl):
-            target = float(self._frame.to_enu(np.array([self._home_lla[0], self._home_lla[1], altitude_amsl]))[2])
-        else:
-            target = float(self._home_p[2]) + self.config.takeoff_altitude
-        # The FC's hold mode tracks the vertical speed in SP_VZ (its LAND uses the same
-        # input); ``_supervise`` sets it until the altitude is reached.
-        self.sim.fc.request_hold()
-        self._takeoff_z = target
-
-    # -------------------------------------------------------- incoming MAVLink
-
-    def _handle(self, link: MavlinkInstance, msg) -> None:
-        kind = msg.get_type()
-        target = getattr(msg, "target_system", 0)
-        if target not in (0, self.config.system_id):
-            return
-        if kind == "SET_ATTITUDE_TARGET":
-            self._on_attitude_target(msg)
-        elif kind in ("COMMAND_LONG", "COMMAND_INT"):
-            if msg.target_component not in (0, self.config.component_id):
-                return
-            if kind == "COMMAND_LONG":
-                params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
-            else:
-                params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.x * 1e-7, msg.y * 1e-7, msg.z)
-            self._command(link, msg, msg.command, params)
-        elif kind == "PARAM_REQUEST_LIST":
-            for i in range(len(self._params)):
-                link.queue(self._param_value(i))
-        elif kind == "PARAM_REQUEST_READ":
-            index = msg.param_index if msg.param_index >= 0 else self._param_index(msg.param_id)
-            if index is not None and 0 <= index < len(self._params):
-                link.queue(self._param_value(index))
-        elif kind == "PARAM_SET":
-            # Read-only: answering with the unchanged value is how a refused set looks.
-            index = self._param_index(msg.param_id)
-            if index is not None:
-                link.queue(self._param_value(index))
-        elif kind == "PING":
-            # A ping request (no target) is answered with the same time and sequence.
-            if msg.target_system == 0 and msg.target_component == 0:
-                link.queue(mavlink.MAVLink_ping_message(msg.time_usec, msg.seq, msg.get_srcSystem(),
-                                                        msg.get_srcComponent()))
-        elif kind == "TIMESYNC":
-            if msg.tc1 == 0:
-                now_ns = int((self._clock() - self._t0) * 1e9)
-                link.queue(mavlink.MAVLink_timesync_message(now_ns, msg.ts1))
-        elif kind != "HEARTBEAT":
-            ignored = self.counters["messages_ignored"]
-            ignored[kind] = ignored.get(kind, 0) + 1
-
-    def _on_attitude_target(self, msg) -> None:
-        mask = msg.type_mask
-        rate_bits = (mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
-                     | mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
-                     | mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE
-                     | mavlink.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE)
-        if mask & rate_bits:
-            # Only the rate loop is modelled: attitude-only setpoints cannot be flown.
-            self.counters["setpoints_unsupported"] += 1
-            return
-        self.counters["setpoints"] += 1
-        self.sim.set_setpoint(np.array([msg.body_roll_rate, -msg.body_pitch_rate, -msg.body_yaw_rate]), msg.thrust)
-
-    def _command(self, link: MavlinkInstance, msg, command: int, p: tuple) -> None:
-        handler = self._command_handlers.get(command)
-        followups: list = []
-        if handler is None:
-            result = mavlink.MAV_RESULT_UNSUPPORTED
-            bucket = self.counters["commands_unsupported"]
-        else:
-            result, followups = handler(self, link, p)
-            bucket = self.counters["commands"]
-            if result != mavlink.MAV_RESULT_ACCEPTED:
-                rejected = self.counters["commands_rejected"]
-                rejected[command] = rejected.get(command, 0) + 1
-        bucket[command] = bucket.get(command, 0) + 1
-        acks = (mavlink.MAV_RESULT_ACCEPTED, result) if command == mavlink.MAV_CMD_DO_SET_MODE else (result,)
-        for ack in acks:
-            link.queue(mavlink.MAVLink_command_ack_message(command, ack, 0, 0, msg.get_srcSystem(),
-                                                           msg.get_srcComponent()))
-        for followup in followups:
-            link.queue(followup)
-
-    def _cmd_arm_disarm(self, link, p) -> tuple[int, list]:
-        force = p[1] == FORCE_MAGIC
-        if p[0] == 1.0:
-            if self.sim.fc.armed:
-                return mavlink.MAV_RESULT_ACCEPTED, []
-            refusal = None if force else self._arming_refusal()
-            if refusal is not None:
-                self._event("arm_refused", reason=refusal)
-                return mavlink.MAV_RESULT_TEMPORARILY_REJECTED, []
-            self._arm()
-            return mavlink.MAV_RESULT_ACCEPTED, []
-        if p[0] == 0.0:
-            if not self.sim.fc.armed or self._disarm("forced" if force else "command", force=force):
-                return mavlink.MAV_RESULT_ACCEPTED, []
-            self._event("disarm_refused", reason="in air")
-            return mavlink.MAV_RESULT_TEMPORARILY_REJECTED, []
-        return mavlink.MAV_RESULT_DENIED, []
-
-    def _cmd_set_mode(self, link, p) -> tuple[int, list]:
-        if not _int(p[0], 0) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-            return mavlink.MAV_RESULT_DENIED, []
-        main, sub = _int(p[1]), _int(p[2], 0)
-        fc = self.sim.fc
-        ok = False
-        if main == Px4MainMode.OFFBOARD:
-            ok = fc.request_offboard()
-        elif main == Px4MainMode.AUTO and sub == Px4AutoMode.LOITER:
-            ok = fc.request_hold()
-        elif main == Px4MainMode.AUTO and sub == Px4AutoMode.LAND:
-            ok = fc.request_land()
-        elif main == Px4MainMode.AUTO and sub == Px4AutoMode.TAKEOFF and fc.armed:
-            self._start_takeoff(math.nan)
-            ok = True
-        # Manual modes need RC (none here), mission/RTL are not modelled: refused like
-        # a PX4 transition that is not allowed.
-        if not ok:
-            self._event("mode_refused", main=main, sub=sub)
-            return mavlink.MAV_RESULT_TEMPORARILY_REJECTED, []
-        return mavlink.MAV_RESULT_ACCEPTED, []
-
-    def _cmd_land(self, link, p) -> tuple[int, list]:
-        # PX4 accepts every NAV_LAND, armed or not, and logs "Landing at current position"
-        # for each; a repeat while landing changes nothing (the FC's failsafe flag stays).
-        repeat = self.sim.fc.mode == FcMode.LAND
-        if not repeat:
-            self.sim.fc.request_land()
-        self._event("land_command", repeat=repeat)
-        return mavlink.MAV_RESULT_ACCEPTED, []
-
-    def _cmd_takeoff(self, link, p) -> tuple[int, list]:
-        if not self.sim.fc.armed:
-            return mavlink.MAV_RESULT_TEMPORARILY_REJECTED, []
-        self._start_takeoff(p[6])
-        return mavlink.MAV_RESULT_ACCEPTED, []
-
-    def _cmd_set_interval(self, link, p) -> tuple[int, list]:
-        ok = math.isfinite(p[1]) and link.set_interval(_int(p[0]), p[1])
-        self._state_due = 0.0
-        return (mavlink.MAV_RESULT_ACCEPTED if ok else mavlink.MAV_RESULT_DENIED), []
-
-    def _cmd_get_interval(self, link, p) -> tuple[int, list]:
-        msg_id = _int(p[0])
-        if msg_id < 0:
-            return mavlink.MAV_RESULT_DENIED, []
-        return mavlink.MAV_RESULT_ACCEPTED, [mavlink.MAVLink_message_interval_message(msg_id, link.interval_us(msg_id))]
-
-    def _cmd_request_message(self, link, p) -> tuple[int, list]:
-        msg_id = _int(p[0])
-        if msg_id == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
-            return mavlink.MAV_RESULT_ACCEPTED, [self._autopilot_version()]
-        build = dict(self._state_streams).get(msg_id)
-        if build is None:
-            return mavlink.MAV_RESULT_DENIED, []
-        return mavlink.MAV_RESULT_ACCEPTED, [build()]
-
-    def _cmd_capabilities(self, link, p) -> tuple[int, list]:
-        return mavlink.MAV_RESULT_ACCEPTED, [self._autopilot_version()]
-
-    _command_handlers = {
-        mavlink.MAV_CMD_COMPONENT_ARM_DISARM: _cmd_arm_disarm,
-        mavlink.MAV_CMD_DO_SET_MODE: _cmd_set_mode,
-        mavlink.MAV_CMD_NAV_LAND: _cmd_land,
-        mavlink.MAV_CMD_NAV_TAKEOFF: _cmd_takeoff,
-        mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: _cmd_set_interval,
-        mavlink.MAV_CMD_GET_MESSAGE_INTERVAL: _cmd_get_interval,
-        mavlink.MAV_CMD_REQUEST_MESSAGE: _cmd_request_message,
-        mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: _cmd_capabilities,
-    }
-
-    # ---------------------------------------------------------- parameters
-
-    def _parameters(self) -> list[tuple[str, float, int]]:
-        """The read-only parameters a client may look at: (name, value, MAV_PARAM_TYPE)."""
-        real, int32 = mavlink.MAV_PARAM_TYPE_REAL32, mavlink.MAV_PARAM_TYPE_INT32
-        c, fc = self.config, self.sim_config.fc
-        return [
-            ("COM_DISARM_LAND", c.disarm_land_s, real),
-            ("COM_DISARM_PRFLT", c.disarm_preflight_s, real),
-            ("COM_OF_LOSS_T", fc.offboard_loss_timeout, real),
-            ("MAV_COMP_ID", c.component_id, int32),
-            ("MAV_SYS_ID", c.system_id, int32),
-            ("MIS_TAKEOFF_ALT", c.takeoff_altitude, real),
-            ("MPC_LAND_SPEED", fc.land_speed, real),
-            ("MPC_TKO_SPEED", c.takeoff_speed, real),
-        ]
-
-    def _param_index(self, name: str) -> int | None:
-        for i, (n, _, _) in enumerate(self._params):
-            if n == name:
-                return i
-        return None
-
-    def _param_value(self, i: int):
-        name, value, kind = self._params[i]
-        return mavlink.MAVLink_param_value_message(name.encode(), _as_param_float(value, kind), kind,
-                                                   len(self._params), i)
-
-    # ---------------------------------------------------------- outgoing state
-
-    def _boot_ms(self) -> int:
-        return int(self.sim.t * 1e3)
-
-    def _heartbeat(self):
-        fc = self.sim.fc
-        base = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_AUTO_ENABLED
-                | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED)
-        if fc.armed:
-            base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
-        if self._crashed:
-            state = mavlink.MAV_STATE_EMERGENCY
-        elif fc.failsafe:
-            state = mavlink.MAV_STATE_CRITICAL
-        else:
-            state = mavlink.MAV_STATE_ACTIVE if fc.armed else mavlink.MAV_STATE_STANDBY
-        return mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base,
-                                                 px4_custom_mode(*self._px4_mode()), state, 3)
-
-    def _sys_status(self):
-        sensors = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
-                   | mavlink.MAV_SYS_STATUS_AHRS | mavlink.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
-                   | mavlink.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
-                   | mavlink.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
-                   | mavlink.MAV_SYS_STATUS_PREARM_CHECK)
-        health = sensors
-        if self.sim.t < self.config.arm_ready_s:
-            health &= ~mavlink.MAV_SYS_STATUS_AHRS
-        if self._arming_refusal() is not None:
-            health &= ~mavlink.MAV_SYS_STATUS_PREARM_CHECK
-        # No battery is simulated: voltage/current/remaining "not sent" (UINT16_MAX, -1, -1).
-        return mavlink.MAVLink_sys_status_message(sensors, sensors, health, self._load_permille, 65535, -1, -1,
-                                                  0, 0, 0, 0, 0, 0)
-
-    def _extended_sys_state(self):
-        sim = self.sim
-        if sim.world.on_ground:
-            landed = mavlink.MAV_LANDED_STATE_ON_GROUND
-        elif sim.fc.mode == FcMode.LAND:
-            landed = mavlink.MAV_LANDED_STATE_LANDING
-        elif self._takeoff_z is not None:
-            landed = mavlink.MAV_LANDED_STATE_TAKEOFF
-        else:
-            landed = mavlink.MAV_LANDED_STATE_IN_AIR
-        return mavlink.MAVLink_extended_sys_state_message(mavlink.MAV_VTOL_STATE_UNDEFINED, landed)
-
-    def _local_position(self):
-        x = self.sim.world.state
-        n, e, d = enu_to_ned(x[P])
-        vn, ve, vd = enu_to_ned(x[V])
-        return mavlink.MAVLink_local_position_ned_message(self._boot_ms(), n, e, d, vn, ve, vd)
-
-    def _global_position(self):
-        x = self.sim.world.state
-        lat, lon, h = self._frame.to_geodetic(x[P])
-        vn, ve, vd = enu_to_ned(x[V])
-        w, qx, qy, qz = q_enu_flu_to_ned_frd(x[Q])
-        yaw = math.atan2(2.0 * (w * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
-        hdg = int(round(math.degrees(yaw) * 100.0)) % 36000
-        return mavlink.MAVLink_global_position_int_message(
-            self._boot_ms(), int(round(math.degrees(lat) * 1e7)), int(round(math.degrees(lon) * 1e7)),
-            int(round(h * 1e3)), int(round((x[2] - self._home_p[2]) * 1e3)),
-            int(round(vn * 100.0)), int(round(ve * 100.0)), int(round(vd * 100.0)), hdg,
-        )
-
-    def _home_position(self):
-        lat, lon, h = self._home_lla
-        n, e, d = enu_to_ned(self._home_p)
-        return mavlink.MAVLink_home_position_message(
-            int(round(math.degrees(lat) * 1e7)), int(round(math.degrees(lon) * 1e7)), int(round(h * 1e3)),
-            n, e, d, (1.0, 0.0, 0.0, 0.0), 0.0, 0.0, 0.0, int(self.sim.t * 1e6),
-        )
-
-    def _system_time(self):
-        return mavlink.MAVLink_system_time_message(int((self.config.utc_epoch_s + self.sim.t) * 1e6), self._boot_ms())
-
-    def _autopilot_version(self):
-        caps = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-                | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
-                | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET)
-        # PX4's version word: major, minor, patch, type (255 = release).
-        version = (1 << 24) | (15 << 16) | (0 << 8) | 255
-        uid = (0x5349544C << 32) | (self.config.seed & 0xFFFFFFFF)  # "SITL" + seed
-        return mavlink.MAVLink_autopilot_version_message(caps, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, uid)
 
     # ------------------------------------------------------------ devices
 
@@ -1006,40 +486,6 @@ def run_vehicle(sim_config: SimConfig, config: VirtualVehicleConfig, stop: threa
         vehicle.stop()
     return vehicle.summary
 
-
-def add_vehicle_arguments(parser: argparse.ArgumentParser) -> None:
-    """Command-line options that override a ``VirtualVehicleConfig`` (see ``config_from_args``)."""
-    parser.add_argument("--companion-port", type=int, default=None, help="UDP port the companion listens on (14540)")
-    parser.add_argument("--companion-local-port", type=int, default=None,
-                        help="vehicle's own port of that link (14580)")
-    parser.add_argument("--gcs-port", type=int, default=None, help="UDP port a GCS listens on (14550)")
-    parser.add_argument("--gcs-local-port", type=int, default=None, help="vehicle's own port of that link (18570)")
-    parser.add_argument("--gnss-pty", default=None, metavar="PATH", help="symlink path of the GNSS pty")
-    parser.add_argument("--mag-pty", default=None, metavar="PATH", help="symlink path of the magnetometer pty")
-    parser.add_argument("--seed", type=int, default=None)
-    parser.add_argument("--truth-out", default=None, metavar="FILE.npz", help="truth log written at stop")
-    parser.add_argument("--status-out", default=None, metavar="FILE.json", help="ports and ptys, written at start")
-    parser.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
-    parser.add_argument("--signing-key-file", default=None, metavar="FILE",
-                        help="enforce MAVLink 2 signing with this key (32 raw bytes or 64 hex digits, mode 600)")
-
-
-def config_from_args(args: argparse.Namespace,
-                     base: VirtualVehicleConfig = VirtualVehicleConfig()) -> VirtualVehicleConfig:
-    """``base`` with the options of ``add_vehicle_arguments`` that were given."""
-    def port(cfg: MavlinkPortConfig, remote, local) -> MavlinkPortConfig:
-        changes = {k: v for k, v in (("remote_port", remote), ("local_port", local)) if v is not None}
-        return replace(cfg, **changes)
-
-    changes = {
-        "companion": port(base.companion, args.companion_port, args.companion_local_port),
-        "gcs": port(base.gcs, args.gcs_port, args.gcs_local_port),
-    }
-    for key in ("gnss_pty", "mag_pty", "seed", "truth_out", "status_out", "signing_key_file"):
-        value = getattr(args, key)
-        if value is not None:
-            changes[key] = value
-    return replace(base, **changes)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -21,9 +21,7 @@ from companion.cli import main
 from companion.experiments import library_config, load_settings
 from companion.loopback import LoopbackRun
 from companion.px4_loopback import Px4Loopback, fly_px4_loopback
-from sitl.px4_bridge import Px4Bridge, Px4BridgeConfig
-from sitl.px4_sitl import Px4Sitl
-from sitl.virtual import DeviceFault
+from sitl import DeviceFault, Px4Bridge, Px4BridgeConfig, Px4Sitl
 
 PX4_DIR = Path(__file__).resolve().parents[2] / "shared" / "px4-sitl"
 
