@@ -184,10 +184,12 @@ def test_offboard_loss_is_px4s_failsafe(tmp_path):
     finally:
         loop.stop()
     events = loop.vehicle_summary()["events"]
-    before = [m for t, m in _modes(events) if t <= killed]
-    after = [(t - killed, m) for t, m in _modes(events) if t > killed]
-    assert before[-1] == "OFFBOARD"
-    assert after and after[0][1] in ("AUTO.RTL", "AUTO.LAND", "AUTO.LOITER")
-    # COM_OF_LOSS_T plus PX4's 1 Hz HEARTBEAT, and the time the service needed to die.
-    assert after[0][0] < 1.0 + 2.5
+    modes = _modes(events)
+    names = [m for _, m in modes]
+    assert "OFFBOARD" in names
+    # PX4's next mode after OFFBOARD (its 1 Hz HEARTBEAT may report OFFBOARD after the kill).
+    t_failsafe, failsafe = modes[names.index("OFFBOARD") + 1]
+    assert failsafe in ("AUTO.RTL", "AUTO.LAND", "AUTO.LOITER")
+    # COM_OF_LOSS_T (1 s) plus up to a HEARTBEAT period, and the time the service needed to die.
+    assert killed < t_failsafe < killed + 1.0 + 2.5
     assert not any(e["event"] == "crash" for e in events)
