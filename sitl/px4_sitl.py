@@ -136,7 +136,9 @@ class Px4Sitl:
             self.wait_ready(timeout)
             for name, value in self.params.items():
                 self.shell("param", "set", name, str(value))
-            self.stop()  # PX4 saves the changed parameters on its way down
+            # Saved now: PX4's own autosave is deferred and a stop right after loses it.
+            self.shell("param", "save")
+            self.stop()
         self._boot()
 
     def shell(self, *command: str) -> str:

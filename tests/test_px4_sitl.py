@@ -90,6 +90,20 @@ def test_bridge_streams_truth_and_devices(tmp_path):
 
 
 @needs_px4
+def test_px4_parameters_hold_after_the_reboot(tmp_path):
+    """IMU_INTEG_RATE acts only from the next boot: set, saved, and in force after it."""
+    px4 = Px4Sitl(PX4_DIR, tmp_path / "px4", params={"IMU_INTEG_RATE": 400, "COM_OF_LOSS_T": 2.5})
+    try:
+        px4.start()
+        px4.wait_ready(60.0)
+        shown = px4.shell("param", "show", "IMU_INTEG_RATE") + px4.shell("param", "show", "COM_OF_LOSS_T")
+    finally:
+        px4.stop()
+    assert px4.log.read_text().count("px4 starting") == 2
+    assert "IMU_INTEG_RATE" in shown and ": 400" in shown and ": 2.5000" in shown
+
+
+@needs_px4
 @pytest.mark.slow
 @MPC_LAG
 def test_hover_completes(tmp_path):
