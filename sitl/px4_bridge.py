@@ -4,8 +4,9 @@ from SIH's ground truth, and that truth logged for scoring.
 PX4's SIH has a simulated GPS and magnetometer for PX4's own EKF2 but no NMEA or serial
 magnetometer output. Its "display" MAVLink link (``sihsim``: PX4 port 19450 + instance,
 sending to 19410 + instance) streams ``HIL_STATE_QUATERNION``, the simulated vehicle's true
-state, at 25 Hz; the bridge asks for ``truth_rate_hz`` with SET_MESSAGE_INTERVAL (re-sent
-until PX4 acknowledges it). That message's ``time_usec`` is 0 there, so truth is stamped at
+state, at 25 Hz; the bridge asks for ``truth_rate_hz`` with SET_MESSAGE_INTERVAL, again
+every second in which less than 80 % of that rate arrived (PX4 not up yet or rebooted, or
+its start-up script's own 25 Hz setting came after the request). That message's ``time_usec`` is 0 there, so truth is stamped at
 its arrival on this process's monotonic clock, the clock the service stamps with too.
 
 Each truth sample becomes a row of ``sitl.world``'s layout; the project's sensor models
@@ -53,6 +54,7 @@ from .world import ROW_SIZE, P, Q, V, W
 
 _TRUTH_COLUMNS = 13
 _REQUEST_RETRY_S = 1.0
+_RATE_OK = 0.8  # of truth_rate_hz: below it the rate is asked for again
 _POLL_S = 0.05
 
 
@@ -150,8 +152,8 @@ class Px4Bridge:
         self._outbox: dict[str, collections.deque] = {name: collections.deque() for name in self.devices}
         self._next = {"gnss": 0.0, "mag": 0.0}
         self._mag_seq = 0
-        self._rate_acked = False
         self._requested_at = -math.inf
+        self._window_n = 0
         self._faults_after_arm = [f for f in config.faults if f.after_arm]
         self._actions = self._schedule([f for f in config.faults if not f.after_arm], self._t0)
         self._armed = False
@@ -200,9 +202,13 @@ class Px4Bridge:
         try:
             while not stop.is_set():
                 now = self._clock()
-                if not self._rate_acked and now - self._requested_at >= _REQUEST_RETRY_S:
-                    self._request_rate()
-                    self._requested_at = now
+                if now - self._requested_at >= _REQUEST_RETRY_S:
+                    # Asked again while the rate measured over the last second is short of
+                    # it: PX4 not up yet, rebooted, or its start-up script's own
+                    # `mavlink stream -r 25` overrode an early request.
+                    if self._window_n < _RATE_OK * self.config.truth_rate_hz * (now - self._requested_at):
+                        self._request_rate()
+                    self._requested_at, self._window_n = now, 0
                 selector.select(max(0.0, min(_POLL_S, self._next_due() - now)))
                 self._receive()
                 self._deliver(self._clock())
@@ -237,8 +243,6 @@ class Px4Bridge:
                     self._on_truth(t, msg)
                 elif kind == "HEARTBEAT" and msg.autopilot == mavlink.MAV_AUTOPILOT_PX4:
                     self._on_heartbeat(t, msg)
-                elif kind == "COMMAND_ACK" and msg.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
-                    self._rate_acked = msg.result == mavlink.MAV_RESULT_ACCEPTED
                 elif kind == "BAD_DATA":
                     self.counters["rx_bad"] += 1
 
@@ -251,6 +255,7 @@ class Px4Bridge:
             self._frame = gnss.frame
             self._origin_set.set()
         row = truth_row(msg, self._frame)
+        self._window_n += 1
         self.counters["truth"] += 1
         self._record(t, row)
         if not self._crashed and row[2] < 0.1 and row[5] < -self.config.crash_speed:

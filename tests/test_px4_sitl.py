@@ -54,11 +54,13 @@ def test_missing_px4_is_a_clear_error(tmp_path, capsys):
 
 @needs_px4
 def test_bridge_streams_truth_and_devices(tmp_path):
-    """PX4 boots in a temp dir, the bridge gets SIH truth at the requested rate and puts
-    the spawn point where it was told, and NMEA and $PCMAG lines come out of the ptys."""
+    """PX4 boots in a temp dir, the bridge gets SIH truth at the requested rate (also after
+    PX4's reboot for a parameter) and puts the spawn point where it was told, and NMEA and
+    $PCMAG lines come out of the ptys."""
     import serial
 
-    px4 = Px4Sitl(PX4_DIR, tmp_path / "px4")
+    # With a parameter: PX4 boots twice, and the truth rate must be asked for again.
+    px4 = Px4Sitl(PX4_DIR, tmp_path / "px4", params={"COM_OF_LOSS_T": 1.5})
     sim = load_settings().sim
     bridge = Px4Bridge(sim.gnss, sim.mag, Px4BridgeConfig(
         gnss_pty=str(tmp_path / "gnss"), mag_pty=str(tmp_path / "mag"), display_port=px4.ports.display_remote,
@@ -75,12 +77,14 @@ def test_bridge_streams_truth_and_devices(tmp_path):
             while time.monotonic() < deadline and (b"GGA" not in got or b"$PCMAG" not in got):
                 got += gnss.read(4096) + mag.read(4096)
         assert b"GGA" in got and b"$PCMAG" in got
+        time.sleep(2.0)
     finally:
         assert px4.stop() is not None
         summary = bridge.stop()
     assert px4.proc.poll() is not None
-    assert summary["truth_rate_hz"] >= 50.0
     truth = np.load(tmp_path / "truth.npz")
+    last = truth["t"] > truth["t"][-1] - 2.0
+    assert last.sum() / 2.0 >= 50.0
     p, q = truth["p"][-1], truth["q"][-1]
     np.testing.assert_allclose(p, [5.0, -2.0, 0.0], atol=0.05)
     yaw = np.degrees(np.arctan2(2 * (q[0] * q[3] + q[1] * q[2]), 1 - 2 * (q[2] ** 2 + q[3] ** 2)))
