@@ -158,11 +158,16 @@ def fly_px4_loopback(trajectory_name: str, mode: int, run: LoopbackRun, *, timeo
 
 
 def run_px4_command(args) -> int:
-    """``companion sitl --autopilot px4``: exit 0 completed, 1 not, 2 PX4 files missing."""
+    """``companion sitl --autopilot px4``: exit 0 completed, 1 not, 2 PX4 files missing (or
+    ``--vehicle-only``, which is the virtual vehicle's)."""
     import sys
 
     from .report import error_table, to_json
 
+    if args.vehicle_only:
+        print("companion sitl: --vehicle-only runs the virtual vehicle; PX4 SITL runs by itself "
+              f"(see {PX4_DIR / 'README.md'})", file=sys.stderr)
+        return 2
     px4_dir = args.px4 or PX4_DIR
     try:
         px4_files(px4_dir)
