@@ -158,7 +158,8 @@ def fly_px4_loopback(trajectory_name: str, mode: int, run: LoopbackRun, *, timeo
 
 
 def run_px4_command(args) -> int:
-    """``companion sitl --autopilot px4``: exit 0 completed, 1 not, 2 PX4 files missing (or
+    """``companion sitl --autopilot px4``: exit 0 completed without a crash, 1 not, 2 PX4
+    files missing (or
     ``--vehicle-only``, which is the virtual vehicle's)."""
     import sys
 
@@ -190,4 +191,5 @@ def run_px4_command(args) -> int:
             if k in result:
                 print(f"{k:24s}{result[k]:8.2f}")
         print(f"files in {directory}")
-    return 0 if result["completed"] else 1
+    # A flight the service ran to its end while the vehicle lay on the ground is no success.
+    return 0 if result["completed"] and not result["crashed"] else 1
