@@ -159,8 +159,7 @@ def fly_px4_loopback(trajectory_name: str, mode: int, run: LoopbackRun, *, timeo
 
 def run_px4_command(args) -> int:
     """``companion sitl --autopilot px4``: exit 0 completed without a crash, 1 not, 2 PX4
-    files missing (or
-    ``--vehicle-only``, which is the virtual vehicle's)."""
+    files missing (or ``--vehicle-only``, which is the virtual vehicle's)."""
     import sys
 
     from .report import error_table, to_json
