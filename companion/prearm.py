@@ -39,7 +39,7 @@ from offboard import Trajectory, VehicleParams
 # Trajectory sampling for the feasibility check: fine enough to see the race's sharpest
 # corner (tens of ms), ~10k samples for a 25 s race.
 SAMPLE_DT_S = 0.0025
-# A signing key is 32 bytes (MAVLink 2); links.fc_decoder.load_signing_key reads it.
+# A signing key is 32 bytes (MAVLink 2); links.load_signing_key reads it.
 PRIVATE_MODE_MASK = 0o077
 
 
@@ -133,7 +133,7 @@ def check_signing_key(path: str | None) -> list[Check]:
     private, 32 raw bytes or 64 hex digits (the loader's own rule)."""
     if not path:
         return [Check("links.fc.signing_key_file", True, "not configured (FC link unsigned)", "warning")]
-    from links.fc_decoder import SigningKeyError, load_signing_key
+    from links import SigningKeyError, load_signing_key
 
     try:
         load_signing_key(path)

@@ -33,12 +33,6 @@ from .px4 import px4_mode_name
 from .signing import SigningVerifier
 from .timesync import FcClock, TimeSync, TimesyncConfig
 
-# Imported from here by sitl/, tests/ and tools/ before this module was split; new code
-# imports them from ``links``.
-from .mavlink_framing import PAYLOAD_LIMITS  # noqa: E402,F401
-from .signing import (  # noqa: E402,F401
-    PX4_UNSIGNED_ALLOWED, advance_signing, enable_signing, load_signing_key, signing_timestamp,
-)
 
 @dataclass(frozen=True)
 class FcDecoderConfig:

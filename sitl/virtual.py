@@ -75,7 +75,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from estimator import AttitudeSample, GnssFix, ImuSample, MagSample
 from links import MagDecoderConfig, encode_gnss_epoch, encode_mag_line
-from links.fc_decoder import load_signing_key
+from links import load_signing_key
 
 from .vehicle import SimConfig, SimVehicle
 from .virtual_commander import CommanderMixin

@@ -28,7 +28,7 @@ from enum import IntEnum
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from links.fc_decoder import (
+from links import (
     PX4_UNSIGNED_ALLOWED, SigningVerifier, advance_signing, enable_signing, signing_timestamp,
 )
 

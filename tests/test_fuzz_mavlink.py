@@ -40,7 +40,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from test_fuzz_nmea import CORRUPTIONS, chunked, corrupt, fast
 
 from estimator.measurements import AttitudeSample, ImuSample
-from links.fc_decoder import (
+from links import (
     PAYLOAD_LIMITS, FcClock, FcDecoder, FcDecoderConfig, SigningVerifier, advance_signing,
     enable_signing, signing_timestamp,
 )

@@ -42,7 +42,7 @@ from companion.recording import (
 )
 from estimator import NavState
 from links.base import Chunk
-from links.fc_decoder import FcDecoder
+from links import FcDecoder
 from offboard import PilotCommand
 
 MAGIC = bytes([137, 77, 67, 65, 80, 48, 13, 10])

@@ -36,7 +36,7 @@ import test_fuzz_mavlink as mav  # noqa: E402
 import test_fuzz_recording as rec  # noqa: E402
 
 from companion.recording import read_recording  # noqa: E402
-from links.fc_decoder import FcDecoder  # noqa: E402
+from links import FcDecoder  # noqa: E402
 
 TARGETS = ("frames", "values", "signing", "tlog", "recording")
 CHUNKS = (1, 3, 17, 100, 1500)
