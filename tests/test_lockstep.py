@@ -98,16 +98,16 @@ def test_solver_failures_are_flown_on_the_fallback_and_counted():
     s = load_settings()
     pilot = make_pilot("mpc", s, with_estimator=False)
     circle = make_trajectory("circle", 1)
-    original = pilot.controller.update
+    original = pilot.controller.command
     calls = {"n": 0}
 
-    def update(t, state, trajectory):
+    def command(state, reference, disturbance):
         calls["n"] += 1
         if calls["n"] == 400:  # half a second of failed solves, mid-circle at speed
             pilot.controller.fail_next(50)
-        return original(t, state, trajectory)
+        return original(state, reference, disturbance)
 
-    pilot.controller.update = update
+    pilot.controller.command = command
     log = fly(circle, s.sim, pilot, config=LockstepConfig(keep_measurements=False))
     m = flight_metrics(log, circle)
     assert m["completed"] and m["controller_fallbacks"] >= 50
