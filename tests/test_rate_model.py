@@ -135,3 +135,25 @@ def test_lockstep_flight_on_the_px4_lag_profile_with_the_rate_model():
     result, _ = fly_experiment(make_trajectory("line"), settings, "mpc", "truth", seed=0)
     assert result["completed"] and not result["crashed"]
     assert result["tracking_position_rmse_m"] < 0.02
+
+
+def test_identify_rates_from_a_recording(tmp_path):
+    """What ``companion identify-rates --recording`` reads: the setpoints sent and the
+    estimated body rates of a service recording."""
+    from companion.experiments import recorded_rates
+    from companion.recording import Recorder
+    from offboard import PilotCommand
+
+    tau = np.array([0.09, 0.09, 0.19])
+    rng = np.random.default_rng(2)
+    t_cmd = np.arange(0.0, 12.0, 0.01)
+    cmd = np.repeat(rng.normal(0.0, 1.5, (len(t_cmd) // 25 + 1, 3)), 25, axis=0)[:len(t_cmd)]
+    omega = np.column_stack([motor_lag(cmd[:, i], 0.01, tau[i]) for i in range(3)])
+    path = tmp_path / "flight.mcap"
+    with Recorder(path, {"config": {}}) as rec:
+        for k, t in enumerate(t_cmd):
+            rec.estimate(t + 0.01, NavState(t + 0.01, np.zeros(3), np.zeros(3), quat.IDENTITY, omega=omega[k]))
+            rec.setpoint(PilotCommand(t=t, body_rates=cmd[k], thrust_normalized=0.5, angular_accel=np.zeros(3),
+                                      thrust=9.8, source="mpc", solve_ms=1.0))
+    fit = identify_rates(*recorded_rates(path))
+    np.testing.assert_allclose(fit.time_constant, tau, rtol=0.08)
