@@ -101,7 +101,9 @@ class Observation:
 
     t: float
     fc_connected: bool
-    fc_armed: bool
+    # None until a heartbeat has told the FC's armed state: "not known" must never read
+    # as "disarmed" (a vehicle armed before the service started would then be flown).
+    fc_armed: bool | None
     fc_offboard: bool
     last_imu_t: float | None
     last_gnss_t: float | None
@@ -172,16 +174,16 @@ class FlightDirector:
 
     def step(self, o: Observation) -> Decision:
         t, m = o.t, self.mission
-        if not o.fc_armed:
+        if o.fc_armed is False:
             self._seen_disarmed = True
         if self.phase in FLYING_PHASES:
             failure = self._check_flight(o)
             if failure is not None:
                 return self._fail(t, *failure)
         if self.phase == Phase.WAITING:
-            if o.fc_connected and o.fc_armed and not self._seen_disarmed:
+            if o.fc_armed and not self._seen_disarmed:
                 return self._fail(t, "fc", "vehicle already armed when the service started")
-            sensors = (o.fc_connected and o.last_imu_t is not None and o.last_gnss_t is not None and o.mag_seen)
+            sensors = (o.fc_connected and o.fc_armed is False and o.last_imu_t is not None and o.last_gnss_t is not None and o.mag_seen)
             return self._to(t, Phase.ALIGNING, "sensors present") if sensors else Decision(self.phase)
         if self.phase == Phase.ALIGNING:
             s = o.state

@@ -328,7 +328,7 @@ class Service:
         st = self._fc_status
         return Observation(
             # Connected means its state is known: a heartbeat has been through the queue.
-            t=t, fc_connected=self.fc.connected and st is not None, fc_armed=bool(st and st.armed),
+            t=t, fc_connected=self.fc.connected and st is not None, fc_armed=None if st is None else st.armed,
             fc_offboard=bool(st and st.mode == "OFFBOARD"), last_imu_t=self._last_imu_arrival,
             last_gnss_t=self._last_gnss_arrival, gnss_fix=self._last_fix, mag_seen=self._mag_seen, state=state,
             consecutive_fallbacks=self._consecutive_fallbacks,

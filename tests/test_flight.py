@@ -107,6 +107,28 @@ def test_refuses_to_fly_a_vehicle_already_armed_at_start():
     assert d.phase == Phase.FAILSAFE and "already armed" in d.failsafe_reason and dec.commands == ()
 
 
+@pytest.mark.parametrize("connected_before", [False, True])
+def test_ticks_before_the_first_heartbeat_do_not_count_as_disarmed(connected_before):
+    """The service ticks at once; until a heartbeat the FC's armed state is unknown. An
+    armed first heartbeat must still be refused, and nothing is ever sent to arm or fly."""
+    d = _director()
+    for k in range(100):  # 1 s with every sensor present but no heartbeat through yet
+        dec = d.step(replace(_obs(0.01 * k), fc_connected=connected_before, fc_armed=None))
+        assert d.phase == Phase.WAITING and not dec.commands and dec.track is None and not dec.idle
+    decisions = [d.step(_obs(1.0 + 0.01 * k, armed=True, offboard=True)) for k in range(500)]
+    assert d.phase == Phase.FAILSAFE and "already armed" in d.failsafe_reason
+    assert not any(dec.commands or dec.track or dec.idle for dec in decisions)
+
+
+def test_a_disarmed_first_heartbeat_after_unknown_ticks_proceeds():
+    d = _director()
+    for k in range(100):
+        d.step(replace(_obs(0.01 * k), fc_armed=None))
+    assert d.phase == Phase.WAITING
+    _, decisions = _fly_to(d, Phase.TAKEOFF)
+    assert any("arm" in dec.commands for dec in decisions)
+
+
 @pytest.mark.parametrize("fault, action", [
     (dict(connected=False), ()),
     (dict(offboard=False), ()),
