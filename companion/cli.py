@@ -124,7 +124,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("path", type=Path)
     p.add_argument("--json", action="store_true")
 
-    p = sub.add_parser("replay", help="the estimator over a recording, compared with the recorded estimates")
+    p = sub.add_parser("replay", help="the companion core over a recording: estimates, setpoints and decisions compared")
     p.add_argument("path", type=Path)
     p.add_argument("--json", action="store_true")
 
@@ -162,14 +162,9 @@ def _run(args) -> int:
 
 
 def _replay(args) -> int:
-    from .recording import recording_metadata, replay
-    from .service import make_decoders, make_estimator, settings_from_table
+    from .replay import replay_service
 
-    meta = recording_metadata(args.path)
-    if "config" not in meta:
-        raise ValueError(f"{args.path}: no service configuration in this recording")
-    settings = settings_from_table(meta["config"], f"{args.path} (recorded configuration)")
-    summary = replay(args.path, make_decoders(settings), make_estimator(settings)).summary()
+    summary = replay_service(args.path).summary()
     if args.json:
         print(to_json(summary))
     else:

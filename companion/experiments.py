@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
+import logging
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -14,27 +17,31 @@ import numpy as np
 from estimator import (
     AttitudeSample, Estimator, EstimatorConfig, GnssFix, MagCalibration, MagSample, NoiseParams, fit_ellipsoid,
 )
+from estimator import quaternion as quat
 from offboard import (
     GeometricConfig, GeometricController, LibraryConfig, MpcConfig, MpcController, Pilot, PilotConfig, VehicleParams,
-    library,
+    export_csv, library, load_csv,
 )
 from offboard.thrust_model import ThrustModel, identify_thrust
 from sitl import ImuConfig, SimConfig, calibration_dance, heading_errors, lockstep_speed, thrust_identification_flight
 from sitl.faults import FaultConfig, FaultInjector, fault_metrics, parse_fault
-from sitl.lockstep import CompanionView, LockstepConfig, flight_metrics, fly
 
 from .config import CONFIG_DIR, apply_overrides, build, load_toml, merge
-from .flight import FailsafeConfig, Observation, check_flight
+from .flight import FailsafeConfig, MissionConfig
+from .lockstep import LockstepConfig, flight_metrics, fly
+
+log = logging.getLogger("companion.experiments")
 
 DEFAULT_FILES = ("vehicle.toml", "sitl.toml", "estimator.toml", "controller.toml")
-# The service's file, of which experiments take the failsafe rules' settings only.
+# The service's file, of which experiments take the mission's take-off and the failsafe
+# rules' settings (a lockstep mission always starts itself).
 SERVICE_FILE = "companion.toml"
 
 
 @dataclass(frozen=True)
 class ExperimentSettings:
     """Everything a lockstep experiment is built from; one TOML table per field.
-    ``failsafe`` defaults to the service's ``[failsafe]`` (``config/companion.toml``)."""
+    ``mission`` and ``failsafe`` default to the service's (``config/companion.toml``)."""
 
     vehicle: VehicleParams = field(default_factory=VehicleParams)
     thrust: ThrustModel = field(default_factory=ThrustModel)
@@ -43,6 +50,7 @@ class ExperimentSettings:
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     geometric: GeometricConfig = field(default_factory=GeometricConfig)
     mpc: MpcConfig = field(default_factory=MpcConfig)
+    mission: MissionConfig = field(default_factory=MissionConfig)
     failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
     faults: FaultConfig = field(default_factory=FaultConfig)
 
@@ -50,7 +58,7 @@ class ExperimentSettings:
 def load_settings(
     extra: list[Path] = (), sim_overrides: list[str] = (), overrides: list[str] = (), world_overrides: list[str] = ()
 ) -> ExperimentSettings:
-    """Defaults from ``config/`` (and the service's ``[failsafe]`` table) merged with
+    """Defaults from ``config/`` (and the service's ``[mission]`` and ``[failsafe]`` tables) merged with
     ``extra`` files, then ``--noise`` overrides
     (keys relative to ``[sim]``) and general overrides (dotted from the top).
 
@@ -59,7 +67,8 @@ def load_settings(
     The table is validated after each file is merged in, so an error names the file that made it invalid.
     """
     service = CONFIG_DIR / SERVICE_FILE
-    table: dict = {"failsafe": load_toml(service).get("failsafe", {})}
+    service_table = load_toml(service)
+    table: dict = {name: service_table.get(name, {}) for name in ("mission", "failsafe")}
     build(ExperimentSettings, table, str(service))
     for path in [CONFIG_DIR / name for name in DEFAULT_FILES] + list(extra):
         t = load_toml(path)
@@ -82,9 +91,58 @@ def library_config() -> LibraryConfig:
     return build(LibraryConfig, load_toml(path), str(path))
 
 
+# Trajectories whose planning costs seconds to minutes (the race: time allocation and
+# corridor rounds of min-snap solves): planned once, kept on disk as rpg CSV.
+PLANNED_ONCE = ("race",)
+# A plan is kept only if its CSV reads back this close to it (else it is planned every time).
+_CACHE_POSITION_TOL_M = 1e-3
+_CACHE_ATTITUDE_TOL_DEG = 0.1
+
+
+def trajectory_cache_dir() -> Path:
+    """``$AGILE_COMPANION_CACHE/trajectories``, default ``~/.cache/agile-companion/trajectories``."""
+    root = os.environ.get("AGILE_COMPANION_CACHE") or Path.home() / ".cache" / "agile-companion"
+    return Path(root) / "trajectories"
+
+
+def _definition_key(name: str, mode: int, overrides: dict) -> str:
+    """Hash of everything a plan depends on: name, mode, overrides, the library table and
+    the planner's source (a changed planner plans again)."""
+    sources = b"".join((Path(library.__file__).parent / f).read_bytes()
+                       for f in ("polynomial.py", "library.py", "csvtraj.py", "flatness.py"))
+    text = repr((name, mode, sorted(overrides.items()), library_config())).encode()
+    return hashlib.sha256(text + sources).hexdigest()[:16]
+
+
+def _reads_back(planned, loaded) -> bool:
+    t = np.linspace(0.0, min(planned.duration, loaded.duration), 20001)
+    a, b = planned.sample(t), loaded.sample(t)
+    return (float(np.max(np.abs(a.p - b.p))) <= _CACHE_POSITION_TOL_M
+            and float(np.degrees(np.max(quat.angle_between(a.q, b.q)))) <= _CACHE_ATTITUDE_TOL_DEG)
+
+
 def make_trajectory(name: str, mode: int = 1, **overrides):
-    """A named trajectory of the configured library (see ``offboard.library.make_trajectory``)."""
-    return library.make_trajectory(name, mode, library_config(), **overrides)
+    """A named trajectory of the configured library (see ``offboard.library.make_trajectory``).
+
+    ``PLANNED_ONCE`` trajectories come from the on-disk cache (``trajectory_cache_dir``,
+    keyed by ``_definition_key``) when planned before: always the CSV's reading, also right
+    after planning, so a run flies the same reference whether or not it planned."""
+    if name not in PLANNED_ONCE:
+        return library.make_trajectory(name, mode, library_config(), **overrides)
+    path = trajectory_cache_dir() / f"{name}-{mode}-{_definition_key(name, mode, overrides)}.csv"
+    if not path.is_file():
+        planned = library.make_trajectory(name, mode, library_config(), **overrides)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        export_csv(planned, tmp)
+        if not _reads_back(planned, load_csv(tmp)):
+            tmp.unlink()
+            log.warning("%s mode %d: the plan does not survive its CSV; not cached", name, mode)
+            return planned
+        os.replace(tmp, path)  # atomic: parallel planners (sweep workers) may race here
+    traj = load_csv(path)
+    traj.name = name
+    return traj
 
 
 def load_trajectory(name: str, mode: int = 1):
@@ -140,31 +198,13 @@ def make_pilot(controller: str, settings: ExperimentSettings, with_estimator: bo
                  PilotConfig(solve_budget_ms=None, fallback=settings.geometric))
 
 
-class FailsafeSupervisor:
-    """The service's in-flight failsafe rules (``companion.flight.check_flight``) as a
-    lockstep supervisor, with the degraded-fix timer they keep between ticks."""
-
-    def __init__(self, config: FailsafeConfig) -> None:
-        self.config = config
-        self._degraded_since: float | None = None
-
-    def __call__(self, view: CompanionView) -> tuple[str, str] | None:
-        o = Observation(t=view.t, fc_connected=view.fc_connected, fc_armed=view.fc_armed,
-                        fc_offboard=view.fc_offboard, last_imu_t=view.last_imu_t, last_gnss_t=view.last_gnss_t,
-                        gnss_fix=view.gnss_fix, mag_seen=True, state=view.state,
-                        consecutive_fallbacks=view.consecutive_fallbacks)
-        failure, self._degraded_since = check_flight(o, self.config, view.reference_position, self._degraded_since)
-        return failure
-
-
 def _fly(traj, settings: ExperimentSettings, controller: str, state_source: str, with_estimator: bool, seed: int,
          faults: FaultInjector | None = None):
-    """One lockstep flight; with ``faults``, under the service's failsafe rules."""
+    """One lockstep flight through the companion core, under the service's mission and failsafe rules."""
     return fly(
-        traj, settings.sim, make_pilot(controller, settings, with_estimator),
-        estimator_latency=_estimator_latency(settings), state_source=state_source,
+        traj, settings.sim, make_pilot(controller, settings, with_estimator), mission=settings.mission,
+        failsafe=settings.failsafe, estimator_latency=_estimator_latency(settings), state_source=state_source,
         seed=seed, config=settings.lockstep, faults=faults,
-        supervisor=FailsafeSupervisor(settings.failsafe) if faults is not None else None,
     )
 
 
@@ -179,8 +219,7 @@ def fly_experiment(traj, settings: ExperimentSettings, controller: str, state_so
                    fault_specs: tuple[str, ...] | list[str] = ()):
     """One closed-loop flight: ``(metrics, FlightLog)``. With ``fault_specs``
     (``KIND@T[:DURATION][=MAGNITUDE]``, see ``sitl.faults``; a bad one is a ValueError
-    before anything flies) the flight runs under the service's failsafe rules
-    and the metrics add ``faults``, ``failsafe_events``, ``fc_final_mode`` and the
+    before anything flies) the metrics add ``faults``, ``failsafe_events``, ``fc_final_mode`` and the
     ``fault_<i>_*`` keys."""
     faults = tuple(parse_fault(spec, settings.faults) for spec in fault_specs)
     injector = FaultInjector(faults, settings.faults, seed, settings.sim.gnss.frame) if faults else None

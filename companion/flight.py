@@ -31,7 +31,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from estimator import FixQuality, NavState
-from offboard import ChainedTrajectory, PositionTable, TimeAllocation, Trajectory, climb_settle_fly, plan_min_snap
+from estimator import quaternion as quat
+from offboard import (
+    ChainedTrajectory, PolynomialTrajectory, PositionTable, TimeAllocation, Trajectory, climb_settle_fly,
+    min_snap_coefficients, plan_min_snap,
+)
 
 
 class Phase(enum.Enum):
@@ -48,6 +52,10 @@ class Phase(enum.Enum):
 
 
 FLYING_PHASES = (Phase.TAKEOFF, Phase.FLYING, Phase.HOVERING)
+
+# The take-off is planned from where the vehicle was when it became ready; moved farther
+# than this before it takes off, it is planned again from where it is.
+REPLAN_DISTANCE_M = 0.25
 
 # GGA's fix-quality codes are not ordered by accuracy (4 fixed, 5 float): rank them.
 FIX_RANK = {"none": 0, "single": 1, "dgps": 2, "rtk_float": 3, "rtk_fixed": 4}
@@ -74,6 +82,8 @@ class MissionConfig:
     min_start_fix: str = field(default="rtk_fixed", metadata={"choices": tuple(FIX_RANK)})
     takeoff_speed: float = field(default=1.0, metadata={"range": (0.1, 5.0), "unit": "m/s"})
     takeoff_accel: float = field(default=1.5, metadata={"range": (0.1, 10.0), "unit": "m/s^2"})
+    # The take-off turns from the vehicle's heading to the trajectory's at most this fast.
+    takeoff_yaw_rate_deg: float = field(default=45.0, metadata={"range": (1.0, 360.0), "unit": "deg/s"})
     settle_s: float = field(default=2.0, metadata={"range": (0.0, 30.0), "unit": "s"})
     hover_after_s: float = field(default=2.0, metadata={"range": (0.0, 60.0), "unit": "s"})
     arming_timeout_s: float = field(default=10.0, metadata={"range": (1.0, 120.0), "unit": "s"})
@@ -126,10 +136,33 @@ class Decision:
     event: tuple[str, dict] | None = None
 
 
-def takeoff_trajectory(ground: np.ndarray, start: np.ndarray, yaw: float, config: MissionConfig) -> Trajectory:
-    """Rest-to-rest climb from ``ground`` (3,) ENU to ``start`` (3,), holding ``yaw``."""
+# Peak rate of the rest-to-rest minimum-snap step over one segment: 35/16 of its mean rate.
+_MIN_SNAP_PEAK_RATE = 35.0 / 16.0
+
+
+def takeoff_trajectory(ground: np.ndarray, start: np.ndarray, yaw: float, config: MissionConfig,
+                       yaw_from: float | None = None) -> Trajectory:
+    """Rest-to-rest climb from ``ground`` (3,) ENU to ``start`` (3,), ending at ``yaw``.
+
+    ``yaw_from``: the vehicle's heading on the ground; the climb turns from it to ``yaw``
+    the short way round, smoothly (minimum snap, rest to rest) and no faster than
+    ``takeoff_yaw_rate_deg`` (the climb is slowed if the turn needs longer): never a yaw
+    step in the reference. None holds ``yaw`` throughout."""
     alloc = TimeAllocation(v_max=config.takeoff_speed, a_max=config.takeoff_accel)
-    return plan_min_snap(np.array([ground, start]), alloc, yaw=yaw, name="takeoff")
+    climb = plan_min_snap(np.array([ground, start]), alloc, yaw=yaw, name="takeoff")
+    if yaw_from is None:
+        return climb
+    turn = float(quat.wrap_angle(yaw - yaw_from))
+    T = max(climb.duration, _MIN_SNAP_PEAK_RATE * abs(turn) / math.radians(config.takeoff_yaw_rate_deg))
+    durations = np.array([T])
+    spline = lambda w: dataclasses.replace(climb.position, coeffs=min_snap_coefficients(w, durations),  # noqa: E731
+                                           durations=durations)
+    position = spline(np.array([ground, start]))
+    # From the heading equivalent to the vehicle's that ends exactly at ``yaw``.
+    heading = spline(np.array([[yaw - turn], [yaw]]))
+    traj = PolynomialTrajectory(position, heading, name="takeoff")
+    traj.gravity = climb.gravity
+    return traj
 
 
 class FlightDirector:
@@ -151,6 +184,8 @@ class FlightDirector:
         self._last_command_t = -math.inf
         self._degraded_since: float | None = None
         self._seen_disarmed = False
+        self._reference: PositionTable | None = None
+        self._planned_ground = np.zeros(3)
 
     def _to(self, t: float, phase: Phase, reason: str, **detail) -> Decision:
         self.phase, self.phase_t = phase, t
@@ -188,6 +223,7 @@ class FlightDirector:
         if self.phase == Phase.ALIGNING:
             s = o.state
             if s is not None and s.heading_sigma <= math.radians(m.ready_heading_sigma_deg) and fix_rank(o.gnss_fix) >= FIX_RANK[m.min_start_fix]:
+                self._plan(s)
                 return self._to(t, Phase.READY, "aligned", heading_sigma_deg=math.degrees(s.heading_sigma))
             return Decision(self.phase)
         if self.phase == Phase.READY:
@@ -224,16 +260,26 @@ class FlightDirector:
             return Decision(self.phase, commands=("land",) if self._retry(t) else ())
         return Decision(self.phase)
 
-    def _start_takeoff(self, o: Observation, reason: str) -> Decision:
+    def _plan(self, s: NavState) -> None:
+        """The take-off from the vehicle's state ``s`` on the ground (position, heading), the
+        whole flight as one reference and its position table: built once the vehicle is
+        ready, so that the take-off tick only starts the clock (planning and the table cost
+        ~130 ms, a dozen ticks)."""
         start = self.trajectory.sample(0.0)
-        s = o.state
-        self.takeoff = takeoff_trajectory(s.p, start.p[0], float(start.yaw[0]), self.mission)
+        heading = float(quat.to_euler(np.asarray(s.q, dtype=float))[2])
+        self.takeoff = takeoff_trajectory(s.p, start.p[0], float(start.yaw[0]), self.mission, yaw_from=heading)
         self.flight = climb_settle_fly(self.takeoff, self.mission.settle_s, self.trajectory)
+        self._reference = PositionTable(self.flight)
+        self._planned_ground = np.array(s.p, dtype=float)
+
+    def _start_takeoff(self, o: Observation, reason: str) -> Decision:
+        replanned = float(np.linalg.norm(o.state.p - self._planned_ground)) > REPLAN_DISTANCE_M
+        if replanned:  # carried elsewhere after it was ready (RC start): plan again, in this tick
+            self._plan(o.state)
         self._flight_t0 = o.t
         # Exact, not the first tick after it: tracking is scored on this clock.
         self.trajectory_t0 = o.t + self.flight.start_of(2)
-        self._reference = PositionTable(self.flight)
-        d = self._to(o.t, Phase.TAKEOFF, reason, takeoff_s=self.takeoff.duration)
+        d = self._to(o.t, Phase.TAKEOFF, reason, takeoff_s=self.takeoff.duration, replanned=replanned)
         return Decision(Phase.TAKEOFF, track=(self.flight, 0.0), event=d.event)
 
     def _check_flight(self, o: Observation) -> tuple[str, str] | None:

@@ -32,7 +32,7 @@ def _stacked(plt, tau: np.ndarray, ylabels: tuple[str, ...], curves: list[tuple[
 
 
 def write_plots(log, trajectory: Trajectory, out_dir: Path, estimation: bool = True, tracking: bool = True) -> list[Path]:
-    """Write the figures for ``log`` (a ``sitl.lockstep.FlightLog``) into ``out_dir``."""
+    """Write the figures for ``log`` (a ``companion.lockstep.FlightLog``) into ``out_dir``."""
     plt = _pyplot()
     out_dir.mkdir(parents=True, exist_ok=True)
     inside = (log.tau >= 0.0) & (log.tau <= trajectory.duration + 1e-9)

@@ -52,10 +52,8 @@ queue grows: its depth is watched, and above ``queue_high_water`` the health say
 (``write_errors``), the health says ``failed``, and what can no longer be written is
 counted as ``lost``; nothing is raised into the callers.
 
-Replay (:func:`replay`): the decoders are deterministic in the (t, data) sequence and the
-estimator is deterministic, so feeding the recorded chunks through fresh decoders into a
-fresh estimator and querying ``state_at(t)`` where estimates were recorded, in the
-recorded order, reproduces every recorded estimate exactly.
+Replay lives in :mod:`companion.replay` (the names ``replay``, ``ReplayResult`` and
+``add_measurements`` are still importable from here).
 """
 from __future__ import annotations
 
@@ -89,7 +87,7 @@ from estimator import AttitudeSample, GnssFix, ImuSample, MagSample, NavState
 from offboard import PilotCommand
 
 if TYPE_CHECKING:
-    from links import Chunk, Decoder
+    from links import Chunk
 
 log = logging.getLogger("companion.recording")
 
@@ -778,143 +776,6 @@ def _json_entries(entries: Mapping[str, str]) -> Iterator[tuple[str, Any]]:
             continue
 
 
-# --- replay -------------------------------------------------------------------------------
-
-@dataclass
-class ReplayResult:
-    """What replaying a recording gave.
-
-    ``estimates``: recorded estimates compared; ``exact``: of those, how many the replay
-    reproduced bit-for-bit (every recorded field equal); ``no_state``: how often the
-    replayed estimator had no state there; ``max_abs_diff``: per field over the estimates
-    it had (``covariance`` only if recorded in full). ``chunks`` / ``bytes`` per link fed,
-    ``skipped_chunks`` per link without a decoder, ``measurements`` per type fed to the
-    estimator, ``decoder_counters`` after the replay. ``t`` (k,) and ``recorded`` /
-    ``replayed``: per field (k, n) arrays for plotting, NaN rows where there was no state.
-    ``bad_records``: malformed messages skipped (see :class:`RecordingReader`).
-    """
-
-    estimates: int = 0
-    exact: int = 0
-    no_state: int = 0
-    max_abs_diff: dict[str, float] = field(default_factory=dict)
-    chunks: dict[str, int] = field(default_factory=dict)
-    bytes: dict[str, int] = field(default_factory=dict)
-    skipped_chunks: dict[str, int] = field(default_factory=dict)
-    measurements: dict[str, int] = field(default_factory=dict)
-    decoder_counters: dict[str, dict] = field(default_factory=dict)
-    truncated: bool = False
-    error: str | None = None
-    bad_records: int = 0
-    t: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    recorded: dict[str, np.ndarray] = field(default_factory=dict)
-    replayed: dict[str, np.ndarray] = field(default_factory=dict)
-
-    @property
-    def identical(self) -> bool:
-        """Every recorded estimate reproduced exactly."""
-        return self.exact == self.estimates
-
-    def summary(self) -> dict:
-        """The scalar results (for JSON output)."""
-        return {"estimates": self.estimates, "exact": self.exact, "identical": self.identical,
-                "no_state": self.no_state,
-                "max_abs_diff": self.max_abs_diff, "chunks": self.chunks, "skipped_chunks": self.skipped_chunks,
-                "measurements": self.measurements, "decoder_counters": self.decoder_counters,
-                "truncated": self.truncated, "error": self.error, "bad_records": self.bad_records}
-
-
-def _recorded_fields(r: EstimateRecord) -> dict[str, np.ndarray]:
-    """The fields a recorded estimate carries (the covariance parts as far as recorded)."""
-    out = {name: getattr(r, name) for name in _STATE_FIELDS}
-    if r.covariance_diagonal is not None:
-        out["covariance_diagonal"] = r.covariance_diagonal
-    if r.covariance is not None:
-        out["covariance"] = r.covariance
-    return out
-
-
-def _state_fields(s: NavState) -> dict[str, np.ndarray]:
-    """The same fields of a live state."""
-    out = {name: np.asarray(getattr(s, name), dtype=float) for name in _STATE_FIELDS}
-    if s.covariance is not None:
-        P = np.asarray(s.covariance, dtype=float)
-        out["covariance_diagonal"], out["covariance"] = np.diagonal(P), P
-    return out
-
-
-def _plot_rows(rows: list[dict[str, np.ndarray] | None]) -> dict[str, np.ndarray]:
-    """Per field (k, n): the rows stacked, NaN where a row has no state (or not the field,
-    or the field in another size than the first row that has it)."""
-    out = {}
-    for name in (*_STATE_FIELDS, "covariance_diagonal"):
-        n = next((r[name].size for r in rows if r is not None and name in r), 0)
-        out[name] = np.array([r[name] if r is not None and name in r and r[name].size == n else np.full(n, np.nan)
-                              for r in rows]).reshape(len(rows), n)
-    return out
-
-
-def add_measurements(estimator, measurements) -> int:
-    """Every estimator input among ``measurements`` into ``estimator.add``, in order; how
-    many. The service and :func:`replay` share this, so they feed the filter alike."""
-    n = 0
-    for m in measurements:
-        if isinstance(m, ESTIMATOR_INPUTS):
-            estimator.add(m)
-            n += 1
-    return n
-
-
-def replay(path: str | Path, decoders: Mapping[str, Decoder], estimator) -> ReplayResult:
-    """Feed the recorded chunks through ``decoders[link].decode(t, data)`` into ``estimator``
-    (via :func:`add_measurements`) and compare ``estimator.state_at(t)`` with every recorded
-    estimate, in the recorded order. ``decoders`` and ``estimator`` must be fresh and built
-    from the recording's configuration (:func:`recording_metadata`)."""
-    res = ReplayResult()
-    chunks, nbytes, skipped, kinds = Counter(), Counter(), Counter(), Counter()
-    diff: dict[str, float] = {}
-    times: list[float] = []
-    rec_rows: list[dict] = []
-    rep_rows: list[dict | None] = []
-    reader = read_recording(path)
-    for r in reader:
-        if isinstance(r, RawRecord):
-            decoder = decoders.get(r.link)
-            if decoder is None:
-                skipped[r.link] += 1
-                continue
-            chunks[r.link] += 1
-            nbytes[r.link] += len(r.data)
-            decoded = decoder.decode(r.t, r.data)
-            add_measurements(estimator, decoded)
-            kinds.update(type(m).__name__ for m in decoded if isinstance(m, ESTIMATOR_INPUTS))
-        elif isinstance(r, EstimateRecord):
-            res.estimates += 1
-            s = estimator.state_at(r.t)
-            want = _recorded_fields(r)
-            got = None if s is None else _state_fields(s)
-            times.append(r.t)
-            rec_rows.append(want)
-            rep_rows.append(got)
-            if got is None:
-                res.no_state += 1
-                continue
-            same = True
-            for name, a in want.items():
-                b = got[name]
-                d = float(np.max(np.abs(a - b))) if a.shape == b.shape else math.inf
-                diff[name] = max(diff.get(name, 0.0), d)
-                same = same and a.shape == b.shape and bool(np.array_equal(a, b))
-            res.exact += same
-    res.max_abs_diff = diff
-    res.chunks, res.bytes, res.skipped_chunks, res.measurements = dict(chunks), dict(nbytes), dict(skipped), dict(kinds)
-    res.decoder_counters = {link: dict(getattr(d, "counters", {})) for link, d in decoders.items()}
-    res.truncated, res.error, res.bad_records = reader.truncated, reader.error, reader.bad_records
-    res.t = np.array(times, dtype=float)
-    res.recorded, res.replayed = _plot_rows(rec_rows), _plot_rows(rep_rows)
-    return res
-
-
 def inspect_recording(path: str | Path) -> dict:
     """Summary of a recording for ``companion inspect``: ``duration_s`` (first to last
     record time), ``records`` per topic, ``links`` (chunks and bytes per link),
@@ -945,3 +806,12 @@ def inspect_recording(path: str | Path) -> dict:
         "setpoints": topics[TOPIC_SETPOINT], "setpoint_sources": dict(sources), "events": dict(events),
         "metadata_keys": sorted(recording_metadata(path)),
     }
+
+
+def __getattr__(name: str):
+    # Replay moved to companion.replay (it drives the core); its names stay importable here.
+    if name in ("replay", "ReplayResult", "add_measurements"):
+        from . import replay as replay_module
+
+        return getattr(replay_module, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

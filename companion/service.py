@@ -30,19 +30,20 @@ from typing import Any, Callable
 
 import numpy as np
 
-from estimator import Estimator, EstimatorConfig, GnssFix, ImuSample, MagSample, NavState
+from estimator import Estimator, EstimatorConfig, ImuSample, NavState
 from links import (
-    Chunk, FcLink, FcLinkConfig, FcStatus, GnssDecoder, GnssDecoderConfig, MagDecoder, MagDecoderConfig,
+    Chunk, FcLink, FcLinkConfig, GnssDecoder, GnssDecoderConfig, MagDecoder, MagDecoderConfig,
     SerialConfig, SerialLink, Telemetry, TelemetryConfig, resolve_session_files,
 )
 from offboard import (
-    GeometricConfig, HoverTrajectory, MpcConfig, MpcController, Pilot, PilotCommand, PilotConfig, ThrustModel,
+    GeometricConfig, HoverTrajectory, MpcConfig, MpcController, Pilot, PilotConfig, ThrustModel,
     VehicleParams,
 )
 
 from .config import CONFIG_DIR, ConfigError, apply_overrides, build, load_toml, merge, to_table
-from .flight import FLYING_PHASES, Decision, FailsafeConfig, FlightDirector, MissionConfig, Observation, Phase
-from .recording import ESTIMATOR_INPUTS, Recorder, RecorderConfig
+from .core import CompanionCore, Setpoint
+from .flight import FLYING_PHASES, FailsafeConfig, MissionConfig, Phase
+from .recording import Recorder, RecorderConfig
 from .systemd import Notifier
 
 log = logging.getLogger("companion")
@@ -166,6 +167,20 @@ def make_estimator(settings: ServiceSettings) -> Estimator:
     return Estimator(settings.estimator)
 
 
+def make_core(settings: ServiceSettings, trajectory, *, solve_budget: bool = True) -> CompanionCore:
+    """The service's companion core: a fresh estimator, the MPC (warmed up) with its
+    geometric fallback, the flight director. ``solve_budget=False`` drops the pilot's
+    wall-clock budget (replay: its solves take their own time)."""
+    s = settings
+    ctrl = MpcController(s.vehicle, s.mpc)
+    pilot_config = dataclasses.replace(s.pilot, fallback=s.geometric)
+    if not solve_budget:
+        pilot_config = dataclasses.replace(pilot_config, solve_budget_ms=None)
+    pilot = Pilot(ctrl, s.vehicle, s.thrust, make_estimator(s), pilot_config)
+    _warm_up(ctrl)
+    return CompanionCore(pilot, trajectory, s.mission, s.failsafe, s.links.fc.heartbeat_timeout_s)
+
+
 def _recording_path(config: RecordingConfig) -> Path:
     stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
     return Path(config.path) / f"flight-{stamp}-{os.getpid()}.mcap"
@@ -211,11 +226,8 @@ class Service:
         self.notifier = notifier or Notifier()
         s = settings
         self.queue: queue.Queue[Chunk] = queue.Queue(maxsize=s.service.queue_max)
-        self.estimator = make_estimator(s)
-        ctrl = MpcController(s.vehicle, s.mpc)
-        self.pilot = Pilot(ctrl, s.vehicle, s.thrust, self.estimator, dataclasses.replace(s.pilot, fallback=s.geometric))
-        _warm_up(ctrl)
-        self.director = FlightDirector(trajectory, s.mission, s.failsafe)
+        self.core = make_core(s, trajectory)
+        self.estimator, self.pilot, self.director = self.core.estimator, self.core.pilot, self.core.director
         self.trajectory = trajectory
         self.fc = FcLink(s.links.fc, self._sink, clock=clock)
         self.serial: dict[str, SerialLink] = {}
@@ -235,25 +247,17 @@ class Service:
             self.recording_path = None
         self.telemetry = Telemetry(s.telemetry, self.status, lambda: self.effective, clock=clock)
         self.counters = {"chunks": 0, "queue_dropped": 0, "ticks": 0, "timer_ticks": 0, "setpoints": 0,
-                         "commands": 0, "estimator_rejected": 0}
+                         "commands": 0}
         self.latency = LatencyStats()
         self.solve = LatencyStats()
         self.solve_cpu = LatencyStats()
         self.events: list[dict] = []
         self._dropping: dict[str, int] = {}  # link -> chunks dropped in its current run of drops
         self._stop = threading.Event()
-        self._fc_status: FcStatus | None = None
-        self._last_imu_arrival: float | None = None
-        self._last_imu_t: float | None = None
-        self._last_gnss_arrival: float | None = None
-        self._last_fix: int | None = None
-        self._mag_seen = False
         self._next_tick = -math.inf
-        self._consecutive_fallbacks = 0
-        self._last_command: PilotCommand | None = None
         self.marker = Path(s.service.state_dir) / INTERRUPTED_MARKER
         if self.marker.exists():
-            self.director.refuse(clock(), f"the flight recorded in {self.marker} never ended (service killed or "
+            self.core.refuse(clock(), f"the flight recorded in {self.marker} never ended (service killed or "
                                           "board reset mid-flight?); inspect the vehicle, then run "
                                           "`companion run --clear-interrupted`")
 
@@ -283,18 +287,8 @@ class Service:
             self.recorder.chunk(chunk)
         imu = False
         for m in chunk.measurements:
-            if isinstance(m, ESTIMATOR_INPUTS):
-                if self.estimator.add(m) == "rejected":
-                    self.counters["estimator_rejected"] += 1
-                if isinstance(m, ImuSample):
-                    imu = True
-                    self._last_imu_arrival, self._last_imu_t = chunk.t, m.t
-                elif isinstance(m, GnssFix):
-                    self._last_gnss_arrival, self._last_fix = chunk.t, int(m.fix_quality)
-                elif isinstance(m, MagSample):
-                    self._mag_seen = True
-            elif isinstance(m, FcStatus):
-                self._fc_status = m
+            self.core.ingest(m, chunk.t)
+            imu = imu or isinstance(m, ImuSample)
         return imu
 
     def _drain(self, timeout: float) -> float | None:
@@ -324,51 +318,34 @@ class Service:
             pass
         return imu_arrival
 
-    def _observe(self, t: float, state: NavState | None) -> Observation:
-        st = self._fc_status
-        return Observation(
-            # Connected means its state is known: a heartbeat has been through the queue.
-            t=t, fc_connected=self.fc.connected and st is not None, fc_armed=None if st is None else st.armed,
-            fc_offboard=bool(st and st.mode == "OFFBOARD"), last_imu_t=self._last_imu_arrival,
-            last_gnss_t=self._last_gnss_arrival, gnss_fix=self._last_fix, mag_seen=self._mag_seen, state=state,
-            consecutive_fallbacks=self._consecutive_fallbacks,
-        )
-
     def tick(self, t: float, imu_arrival: float | None) -> None:
-        """One control period at process time ``t``."""
+        """One control period at process time ``t``: the core decides, this carries it out."""
         self.counters["ticks"] += 1
-        state = self.estimator.state_at(t) if self.estimator.aligned else None
+        a = self.core.tick(t)
+        state = a.estimate
         if state is not None and self.recorder is not None:
             self.recorder.estimate(t, state)
-        decision = self.director.step(self._observe(t, state))
-        self._act(t, state, decision, imu_arrival)
+        if a.setpoint is not None:
+            self._send(t, a.setpoint, imu_arrival)
+        for name in a.commands:
+            self.counters["commands"] += 1
+            getattr(self.fc, name)()
+        if a.event is not None:
+            self._event(t, a.event.kind, a.event.detail)
+            if a.phase == Phase.ARMING:
+                self._mark_flight(t)
         self.notifier.watchdog(t)
         if state is not None:
             self.telemetry.publish("state", {"t": t, "p": state.p, "v": state.v, "q": state.q,
-                                             "covariance_diag": np.diag(state.covariance), "phase": decision.phase.value})
+                                             "covariance_diag": np.diag(state.covariance), "phase": a.phase.value})
 
-    def _act(self, t: float, state: NavState | None, d: Decision, imu_arrival: float | None) -> None:
-        if d.track is not None and state is not None:
-            traj, tau = d.track
-            cmd = self.pilot.command(t, tau, state, traj)
-            self._send(t, cmd, imu_arrival)
-            self._consecutive_fallbacks = self._consecutive_fallbacks + 1 if cmd.source == "fallback" else 0
-        elif d.idle:
-            self.fc.send_rates(np.zeros(3), 0.0)
-            self.counters["setpoints"] += 1
-        for name in d.commands:
-            self.counters["commands"] += 1
-            getattr(self.fc, name)()
-        if d.event is not None:
-            self._event(t, *d.event)
-            if d.phase == Phase.ARMING:
-                self._mark_flight(t)
-
-    def _send(self, t: float, cmd: PilotCommand, imu_arrival: float | None) -> None:
-        self.fc.send_rates(cmd.body_rates, cmd.thrust_normalized)
+    def _send(self, t: float, sp: Setpoint, imu_arrival: float | None) -> None:
+        self.fc.send_rates(sp.body_rates, sp.thrust_normalized)
         sent = self.clock()
         self.counters["setpoints"] += 1
-        self._last_command = cmd
+        cmd = sp.command
+        if cmd is None:  # the idle stream before take-off
+            return
         if imu_arrival is not None:
             self.latency.add((sent - imu_arrival) * 1e3)
         self.solve.add(cmd.solve_ms)
@@ -404,7 +381,9 @@ class Service:
         d = self.director
         out = {
             "phase": d.phase.value, "failsafe_reason": d.failsafe_reason, "trajectory": self.trajectory.name,
-            "trajectory_t0": d.trajectory_t0, "counters": dict(self.counters), "pilot": dict(self.pilot.counters),
+            "trajectory_t0": d.trajectory_t0,
+            "counters": {**self.counters, "estimator_rejected": self.core.counters["estimator_rejected"]},
+            "pilot": dict(self.pilot.counters),
             "events": list(self.events), "recording": str(self.recording_path) if self.recording_path else None,
             "links": {"fc": self.fc.health(), **{name: link.health() for name, link in self.serial.items()}},
             "telemetry": self.telemetry.health(),
@@ -468,7 +447,7 @@ class Service:
             log.error("cannot write the in-flight marker %s: %s", self.marker, e)
 
     def _finished(self) -> bool:
-        d, st = self.director, self._fc_status
+        d, st = self.director, self.core.fc_status
         return d.phase == Phase.DONE or (d.phase == Phase.FAILSAFE and st is not None and not st.armed)
 
     def _shutdown(self) -> None:

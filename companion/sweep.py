@@ -273,8 +273,8 @@ CASE_KEYS = ("tracking_position_rmse_m", "tracking_position3d_rmse_m", "estimati
 def fly_case(spec: FlightSpec, overrides: tuple[str, ...]) -> dict:
     """One closed-loop ``companion fly --state ekf --controller mpc`` flight (runs in a worker).
 
-    A run the lockstep refuses to fly (the estimator does not align in the pre-roll at
-    extreme noise) is a failed case, ``error`` saying why, not the end of the sweep."""
+    A run that never takes off (the estimator does not reach the mission's heading σ
+    within ``max_start_s`` at extreme noise) is a failed case, ``error`` saying why, not the end of the sweep."""
     args = argparse.Namespace(
         trajectory=spec.trajectory, mode=spec.mode, delay=spec.delay, seed=spec.seed, preset=spec.preset,
         config=list(spec.config), noise=list(spec.noise) + list(overrides), world=[], no_compensation=False,

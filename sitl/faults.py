@@ -326,7 +326,7 @@ def _rmse(log, ref, sel: np.ndarray) -> float | None:
 
 def fault_metrics(log, trajectory, faults: tuple[Fault, ...], injector: FaultInjector | None,
                   config: FaultConfig = FaultConfig()) -> dict:
-    """Flat JSON keys for a flight with ``faults`` (``sitl.lockstep.FlightLog`` ``log``).
+    """Flat JSON keys for a flight with ``faults`` (the lockstep driver's ``FlightLog`` ``log``).
 
     ``faults`` (list of dicts, each with ``affected``; a clock jump's with the link map's
     ``fc_clock_resets``), ``failsafe_events``, ``fc_final_mode``, and per fault

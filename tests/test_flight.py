@@ -174,3 +174,29 @@ def test_arming_refused_gives_up_without_flying():
         dec = d.step(_obs(t + 0.01 * k))  # the FC never arms
     assert d.phase == Phase.FAILSAFE and "refused" in d.failsafe_reason
     assert d.step(_obs(t + 5.0)).commands == ()
+
+
+@pytest.mark.parametrize("heading_deg", [90.0, -170.0, 0.0])
+def test_takeoff_turns_from_the_vehicles_heading_to_the_trajectorys_within_the_rate_limit(heading_deg):
+    """PX4 spawns facing north while hover/line face east: the climb starts at the vehicle's
+    heading and ends at the trajectory's, smoothly, never a yaw step."""
+    from estimator import quaternion as quat
+
+    h = np.radians(heading_deg)
+    q = np.array([np.cos(h / 2), 0.0, 0.0, np.sin(h / 2)])
+    d = _director()
+    armed = offboard = False
+    t = 0.0
+    while d.phase != Phase.TAKEOFF:
+        dec = d.step(_obs(t, armed=armed, offboard=offboard, state=replace(_state(), q=q)))
+        armed = armed or "arm" in dec.commands
+        offboard = offboard or "start_offboard" in dec.commands
+        t += 0.01
+    times = np.linspace(0.0, d.takeoff.duration, 2001)
+    ref = d.takeoff.flat(times)
+    assert quat.wrap_angle(ref.yaw[0] - h) == pytest.approx(0.0, abs=1e-9)
+    assert quat.wrap_angle(ref.yaw[-1] - TRAJ.sample(0.0).yaw[0]) == pytest.approx(0.0, abs=1e-9)
+    assert np.max(np.abs(np.diff(ref.yaw))) < np.radians(1.0)  # continuous
+    assert np.max(np.abs(ref.yaw_rate)) <= np.radians(MISSION.takeoff_yaw_rate_deg) + 1e-9
+    assert abs(ref.yaw_rate[0]) < 1e-9 and abs(ref.yaw_rate[-1]) < 1e-9  # rest to rest
+    np.testing.assert_allclose(ref.p[-1], [0, 0, 1.0], atol=1e-9)

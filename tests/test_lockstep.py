@@ -1,14 +1,17 @@
-"""Closed-loop lockstep flights through the whole stack: world, FC, sensors, EKF, controllers."""
+"""Closed-loop lockstep flights through the whole stack: world, FC, sensors, EKF, controllers,
+driven by the companion core as on the vehicle (ground, alignment, arming, take-off)."""
 import json
 from dataclasses import replace
 
+import numpy as np
 import pytest
 
 from companion.cli import main
 from companion.experiments import load_settings, make_pilot
+from companion.flight import MissionConfig
 from estimator import AttitudeSample, GnssFix, MagSample
 from companion.experiments import make_trajectory
-from sitl.lockstep import LockstepConfig, flight_metrics, fly
+from companion.lockstep import LockstepConfig, flight_metrics, fly
 
 DESIGN_KEYS = {
     f"{kind}_{axis}_rmse_m" for kind in ("tracking", "estimation") for axis in ("x", "y", "z", "position", "position3d")
@@ -134,3 +137,27 @@ def test_cli_takes_a_csv_trajectory_it_exported(tmp_path, capsys):
     loaded = json.loads(capsys.readouterr().out)
     assert loaded["max_velocity_mps"] == pytest.approx(original["max_velocity_mps"], rel=0.01)
     assert main(["trajectory", str(tmp_path / "missing.csv")]) == 2
+
+
+def test_every_flight_starts_on_the_ground_arms_and_takes_off_like_the_vehicle(hover):
+    s = load_settings()
+    log = fly(hover, s.sim, make_pilot("mpc", s, with_estimator=False), config=LockstepConfig(keep_measurements=False))
+    kinds = [e["kind"] for e in log.phase_events]
+    assert kinds[:5] == ["aligning", "ready", "arming", "takeoff", "flying"]
+    assert log.p[0, 2] < 0.05 and log.fc_mode[0] == -1  # on the ground, disarmed
+    # The FC entered offboard only after the idle stream ran, then climbed to the start.
+    first_offboard = int(np.flatnonzero(log.fc_mode == 1)[0])
+    assert log.tau[first_offboard] < -MissionConfig().settle_s and abs(log.p[first_offboard, 2]) < 0.05
+    assert abs(log.p[np.searchsorted(log.tau, 0.0), 2] - 1.0) < 0.01
+    assert flight_metrics(log, hover)["completed"]
+
+
+def test_a_vehicle_armed_before_the_companion_starts_is_refused_and_never_flown(hover):
+    s = load_settings()
+    log = fly(hover, s.sim, make_pilot("mpc", s, with_estimator=False), armed_at_start=True,
+              config=LockstepConfig(keep_measurements=False))
+    [refusal] = log.events
+    assert refusal["source"] == "companion" and refusal["action"] == "fc" and "already armed" in refusal["reason"]
+    assert not log.commanded.any() and not (log.fc_mode == 1).any()  # never a setpoint, never offboard
+    assert set(log.phase) <= {"waiting", "failsafe"} and log.t[-1] >= 1.0
+    assert not flight_metrics(log, hover)["completed"]

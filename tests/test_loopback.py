@@ -4,7 +4,7 @@ their real links (MAVLink/UDP, NMEA and magnetometer on ptys, Zenoh), one hover 
 One flight feeds several checks (each is a behaviour a user relies on): it completes and
 tracks, a ground station in this process sees the state at the configured rate and the
 vehicle leave, the GNSS cable pulled mid-flight is survived without a restart, the
-recording replays to exactly the recorded estimates, and inspect reads the recording.
+recording replays to exactly the recorded estimates, setpoints and decisions, and inspect reads the recording.
 """
 import threading
 import time
@@ -14,8 +14,7 @@ import pytest
 from companion.ground import GroundConfig, GroundView
 from companion.inspect import inspect_path
 from companion.loopback import LoopbackRun, fly_loopback, free_tcp_port
-from companion.recording import recording_metadata, replay
-from companion.service import make_decoders, make_estimator, settings_from_table
+from companion.replay import replay_service
 from links import SessionConfig
 
 pytestmark = pytest.mark.slow
@@ -88,12 +87,13 @@ def test_ground_station_sees_state_and_departure(flight):
     assert seen["alive_after"] == []
 
 
-def test_replay_reproduces_the_recorded_estimates_exactly(flight):
+def test_replay_reproduces_estimates_setpoints_and_decisions_exactly(flight):
     run, _, _ = flight
-    settings = settings_from_table(recording_metadata(run.recording)["config"])
-    res = replay(run.recording, make_decoders(settings), make_estimator(settings))
-    assert res.estimates > 1000
-    assert res.identical and res.exact == res.estimates
+    res = replay_service(run.recording)
+    assert res.estimates > 1000 and res.setpoints > 500 and res.decisions >= 6
+    assert res.identical and res.exact == res.estimates, res.first_divergence
+    assert res.decisions_exact == res.decisions
+    assert res.setpoints_exact + res.setpoints_overrun == res.setpoints
 
 
 def test_inspect_reads_the_recording(flight):

@@ -27,9 +27,10 @@ from mcap.reader import make_reader
 
 from companion.config import build, to_table
 from companion.recording import (
-    EstimateRecord, EventRecord, RawRecord, Recorder, RecorderConfig, SetpointRecord, add_measurements,
-    inspect_recording, read_recording, recording_metadata, replay,
+    EstimateRecord, EventRecord, RawRecord, Recorder, RecorderConfig, SetpointRecord, inspect_recording,
+    read_recording, recording_metadata,
 )
+from companion.replay import add_measurements, replay
 from estimator import (
     AttitudeSample, Estimator, EstimatorConfig, FixQuality, GnssFix, ImuSample, MagSample, NavState, synthetic,
 )

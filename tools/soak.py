@@ -12,7 +12,7 @@ history depths and counters; then the least-squares trend of memory and timing o
 minutes after the first (warm-up: solver caches, reference tables, the estimator's history
 filling), and the allocation sites that grew most between the first and the last snapshot.
 
-``lockstep``: ``sitl.lockstep.fly`` with the configured MPC and estimator on the EKF's
+``lockstep``: ``companion.lockstep.fly`` with the configured MPC and estimator on the EKF's
 state (what ``companion fly --state ekf`` runs), raw measurements not kept. Time is
 simulated, so the "period" columns are the wall time each 10 ms tick took (simulation,
 estimator and controller together) and ``cmd`` the Pilot's share of it. The runner's own
@@ -61,7 +61,7 @@ from companion.report import to_json  # noqa: E402
 from companion.flight import Phase  # noqa: E402
 from companion.service import LatencyStats, Service, load_service_settings  # noqa: E402
 from offboard import ChainedTrajectory, HoverTrajectory, Trajectory, export_csv  # noqa: E402
-from sitl.lockstep import fly  # noqa: E402
+from companion.lockstep import fly  # noqa: E402
 from sitl.metrics import pose_errors  # noqa: E402
 
 MINUTE_S = 60.0
@@ -155,7 +155,7 @@ class MinuteRows:
 # --- lockstep ---------------------------------------------------------------------------------
 
 class _LockstepProbe:
-    """Stands in for the Pilot handed to ``sitl.lockstep.fly`` (every attribute is the
+    """Stands in for the Pilot handed to ``companion.lockstep.fly`` (every attribute is the
     pilot's) and times each tick: the wall time between successive ``command`` calls is a
     whole lockstep tick, the call itself the Pilot's share. At each simulated minute it
     closes a row; at the end of the first it takes the first snapshot (outside the timing)."""
