@@ -11,7 +11,8 @@ a later decision depends on. Compared: each estimate (every recorded field), eac
 setpoint (every field of the ``PilotCommand`` but ``solve_ms``, a wall time), each phase
 or failsafe event (kind and detail). A live tick flown on the fallback because its solve
 overran the wall-clock budget cannot be reproduced (the replayed solve takes its own
-time): it is counted as ``setpoints_overrun`` and not held against the replay.
+time), nor a later fallback tick whose controller state those ticks changed: they are
+counted as ``setpoints_overrun`` and not held against the replay.
 """
 from __future__ import annotations
 
@@ -158,6 +159,7 @@ class _Comparison:
     def __init__(self, core: CompanionCore, res: ReplayResult) -> None:
         self.core, self.res = core, res
         self.last = None  # the Actions of the latest replayed tick
+        self._overran = False  # a live overrun was seen: the fallback's state differs from here on
 
     def tick(self, t: float):
         if self.last is None or self.last.t != t:
@@ -174,9 +176,11 @@ class _Comparison:
         cmd = a.setpoint.command if a is not None and a.t == r.t and a.setpoint is not None else None
         if cmd is not None and all(_same(getattr(r, f), getattr(cmd, f)) for f in _SETPOINT_FIELDS):
             self.res.setpoints_exact += 1
-        elif cmd is not None and r.source == "fallback" and cmd.source != "fallback":
-            # Flown live on the fallback because the solve overran the wall-clock budget
-            # (the replayed pilot has none; a failed solve would fail again).
+        elif cmd is not None and r.source == "fallback" and (cmd.source != "fallback" or self._overran):
+            # Flown live on the fallback because the solve overran the wall-clock budget (the
+            # replayed pilot has none; a failed solve would fail again), or on a fallback
+            # whose state such ticks had changed.
+            self._overran = True
             self.res.setpoints_overrun += 1
         else:
             self._diverged(r.t, "setpoint", {f: np.asarray(getattr(r, f)).tolist() if f != "source" else r.source

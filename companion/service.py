@@ -247,10 +247,12 @@ class Service:
             self.recording_path = None
         self.telemetry = Telemetry(s.telemetry, self.status, lambda: self.effective, clock=clock)
         self.counters = {"chunks": 0, "queue_dropped": 0, "ticks": 0, "timer_ticks": 0, "setpoints": 0,
-                         "commands": 0}
+                         "commands": 0, "tick_overruns": 0}
         self.latency = LatencyStats()
         self.solve = LatencyStats()
         self.solve_cpu = LatencyStats()
+        self.tick_ms = LatencyStats()  # wall time of a whole tick (decide, send, record, publish)
+        self.event_tick_ms: dict[str, float] = {}  # event kind -> wall time (ms) of the tick that decided it
         self.events: list[dict] = []
         self._dropping: dict[str, int] = {}  # link -> chunks dropped in its current run of drops
         self._stop = threading.Event()
@@ -321,6 +323,7 @@ class Service:
     def tick(self, t: float, imu_arrival: float | None) -> None:
         """One control period at process time ``t``: the core decides, this carries it out."""
         self.counters["ticks"] += 1
+        w0 = time.perf_counter()
         a = self.core.tick(t)
         state = a.estimate
         if state is not None and self.recorder is not None:
@@ -338,6 +341,11 @@ class Service:
         if state is not None:
             self.telemetry.publish("state", {"t": t, "p": state.p, "v": state.v, "q": state.q,
                                              "covariance_diag": np.diag(state.covariance), "phase": a.phase.value})
+        tick_ms = (time.perf_counter() - w0) * 1e3
+        self.tick_ms.add(tick_ms)
+        self.counters["tick_overruns"] += tick_ms > 1e3 / self.settings.service.control_rate_hz
+        if a.event is not None:  # the costly ticks, if any, are the ones that change phase
+            self.event_tick_ms[a.event.kind] = tick_ms
 
     def _send(self, t: float, sp: Setpoint, imu_arrival: float | None) -> None:
         self.fc.send_rates(sp.body_rates, sp.thrust_normalized)
@@ -392,6 +400,8 @@ class Service:
         out.update(self.latency.summary("latency_ms"))
         out.update(self.solve.summary("mpc_solve_ms"))
         out.update(self.solve_cpu.summary("mpc_cpu_solve_ms"))
+        out.update(self.tick_ms.summary("tick_ms"))
+        out["event_tick_ms"] = dict(self.event_tick_ms)
         return out
 
     def stop(self) -> None:

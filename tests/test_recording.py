@@ -232,6 +232,19 @@ def test_replay_detects_a_divergence(flight):
     assert res.max_abs_diff["q"] > 0.0 and res.max_abs_diff["covariance"] > 0.0
 
 
+def test_replay_of_nothing_comparable_is_not_identical(flight, tmp_path):
+    """Raw chunks but no estimate, setpoint or decision: nothing was compared, which must
+    not pass for a reproduced flight (``companion replay`` exits non-zero on it)."""
+    path = tmp_path / "raw_only.mcap"
+    rec = Recorder(path, {"config": {}}, clock=SimClock(), config=RecorderConfig(fsync=False))
+    for r in list(read_recording(flight.path))[:200]:
+        if isinstance(r, RawRecord):
+            rec.chunk(Chunk(r.link, r.t, r.data, ()))
+    assert rec.close(timeout=10.0)
+    res = replay(path, make_decoders(), fresh_estimator(flight.path))
+    assert res.compared == 0 and sum(res.chunks.values()) > 0 and not res.identical
+
+
 def test_close_flushes_everything(flight):
     h = flight.health
     expected = sum(flight.chunks.values()) + flight.estimates + flight.setpoints + sum(flight.events.values())
