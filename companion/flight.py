@@ -7,8 +7,9 @@
 (``Observation``): it returns the new phase, what to send (a trajectory to track, or
 nothing) and the FC commands to issue. It never touches a link, so every transition and
 every failsafe is unit-testable without threads or sockets.
-The in-flight rules are the pure function ``check_flight``; ``companion fly --fault`` runs
-the same function as its lockstep supervisor, so a fault flown there fails safe as the service would.
+The in-flight rules are the pure function ``check_flight``. The director is driven by the
+companion core (``companion.core``) on the vehicle, in lockstep and in replay alike, so a
+fault flown in lockstep fails safe as the service would.
 
 Failsafes hand control back to the FC and never resume: once in FAILSAFE the service sends
 no setpoint again until it is restarted, and a service started while the vehicle is
@@ -79,6 +80,10 @@ class MissionConfig:
     # switches the FC to offboard.
     start: str = field(default="rc", metadata={"choices": ("auto", "rc")})
     ready_heading_sigma_deg: float = field(default=2.0, metadata={"range": (0.1, 30.0), "unit": "deg"})
+    # Ready anyway after this long aligning with an estimate and the start fix, whatever the
+    # heading σ (the event says which). None: wait for the σ (the vehicle). Experiments set
+    # it, as an impatient operator would, so that a noisy sensor case still flies.
+    ready_timeout_s: float | None = field(default=None, metadata={"range": (0.0, 3600.0), "unit": "s"})
     min_start_fix: str = field(default="rtk_fixed", metadata={"choices": tuple(FIX_RANK)})
     takeoff_speed: float = field(default=1.0, metadata={"range": (0.1, 5.0), "unit": "m/s"})
     takeoff_accel: float = field(default=1.5, metadata={"range": (0.1, 10.0), "unit": "m/s^2"})
@@ -222,9 +227,12 @@ class FlightDirector:
             return self._to(t, Phase.ALIGNING, "sensors present") if sensors else Decision(self.phase)
         if self.phase == Phase.ALIGNING:
             s = o.state
-            if s is not None and s.heading_sigma <= math.radians(m.ready_heading_sigma_deg) and fix_rank(o.gnss_fix) >= FIX_RANK[m.min_start_fix]:
-                self._plan(s)
-                return self._to(t, Phase.READY, "aligned", heading_sigma_deg=math.degrees(s.heading_sigma))
+            if s is not None and fix_rank(o.gnss_fix) >= FIX_RANK[m.min_start_fix]:
+                converged = s.heading_sigma <= math.radians(m.ready_heading_sigma_deg)
+                if converged or (m.ready_timeout_s is not None and t - self.phase_t >= m.ready_timeout_s):
+                    self._plan(s)
+                    return self._to(t, Phase.READY, "aligned" if converged else "alignment timeout",
+                                    heading_sigma_deg=math.degrees(s.heading_sigma))
             return Decision(self.phase)
         if self.phase == Phase.READY:
             if m.start == "auto":

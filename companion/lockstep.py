@@ -43,6 +43,9 @@ class LockstepConfig:
     # Longest the core may take from power-up to take-off (sensors, alignment at rest to
     # the mission's heading σ, arming) before the run is abandoned as a RuntimeError.
     max_start_s: float = field(default=60.0, metadata={"range": (1.0, 600.0), "unit": "s"})
+    # The mission's ready_timeout_s in lockstep: start after this long aligning whatever the
+    # heading σ (noise sweeps whose filter cannot reach it on the ground still fly).
+    ready_timeout_s: float = field(default=20.0, metadata={"range": (0.0, 600.0), "unit": "s"})
     tail_s: float = field(default=0.5, metadata={"range": (0.0, 60.0), "unit": "s"})
     # The simulated FC's HEARTBEAT period (its armed state and mode reach the core so often).
     heartbeat_period_s: float = field(default=0.1, metadata={"range": (0.001, 5.0), "unit": "s"})
@@ -215,7 +218,8 @@ def fly(
     armed_at_start: bool = False,
 ) -> FlightLog:
     """Fly ``trajectory`` in lockstep through a ``CompanionCore`` around ``pilot`` and
-    return the log (module docstring). The mission starts itself (``start="auto"``).
+    return the log (module docstring). The mission starts itself (``start="auto"``) and is
+    ready at the latest ``config.ready_timeout_s`` after aligning began.
 
     The pilot's estimator (if it has one) is fed every measurement that reaches the
     companion and decides readiness and failsafes; it is required for
@@ -242,8 +246,9 @@ def fly(
     if armed_at_start:
         fc.arm()
     pilot.reset()
-    core = CompanionCore(pilot, trajectory, dataclasses.replace(mission, start="auto"), failsafe,
-                         fc_link.heartbeat_timeout_s)
+    core = CompanionCore(pilot, trajectory,
+                         dataclasses.replace(mission, start="auto", ready_timeout_s=config.ready_timeout_s),
+                         failsafe, fc_link.heartbeat_timeout_s)
     link = SimFcLink(vehicle, fc_link, config.heartbeat_period_s)
 
     tick = 1.0 / config.control_rate_hz

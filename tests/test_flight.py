@@ -101,6 +101,21 @@ def test_not_ready_until_heading_converged_and_rtk_fixed():
     assert d.phase == Phase.READY
 
 
+def test_ready_timeout_starts_on_a_heading_that_never_converges_only_when_configured():
+    wide = _state(heading_sigma=np.radians(5.0))
+    d = _director()
+    for k in range(3000):
+        d.step(_obs(0.01 * k, state=wide))
+    assert d.phase == Phase.ALIGNING  # the vehicle's default: wait for the σ
+    d = _director(replace(MISSION, ready_timeout_s=20.0))
+    for k in range(3000):
+        dec = d.step(_obs(0.01 * k, state=wide))
+        if d.phase == Phase.READY:
+            break
+    assert dec.event[0] == "ready" and dec.event[1]["reason"] == "alignment timeout"
+    assert 20.0 <= 0.01 * k <= 20.02
+
+
 def test_refuses_to_fly_a_vehicle_already_armed_at_start():
     d = _director()
     dec = d.step(_obs(0.0, armed=True, offboard=True))
