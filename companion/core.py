@@ -152,6 +152,9 @@ class CompanionCore:
     def _prepare(self, t: float, state: NavState) -> None:
         """Once ready on the ground: one command on the planned flight builds the
         controller's reference tables now (~100 ms for a lap), not in the take-off tick;
-        the reset forgets that solve, so the flight starts as from cold."""
+        the reset forgets that solve, so the flight starts as from cold, and its counters
+        do not count it (its first solve builds the table and would count as an overrun)."""
+        counters = dict(self.pilot.counters)
         self.pilot.command(t, 0.0, state, self.director.flight)
         self.pilot.reset()
+        self.pilot.counters.update(counters)

@@ -331,7 +331,10 @@ def test_solver_failing_for_good_lands_after_fallback_ticks_max(hover, settings)
     m, log = _fly(hover, settings, "solver_failure@2")
     [e] = _companion_events(m)
     assert (e["action"], e["reason"]) == ("land", "controller on fallback too long")
-    assert e["t"] == pytest.approx(T + 0.51, abs=0.006)  # the 51st consecutive fallback tick
+    # Ticks are 10 ms apart from the take-off, not from trajectory time 0: the first failed
+    # solve is the first tick at or after T, the failsafe the tick after the 51st.
+    first = float(log.tau[log.tau >= T][0])
+    assert e["t"] == pytest.approx(first + 0.51, abs=1e-6)
     assert m["controller_fallbacks"] == 51 and m["fault_0_outcome"] == "land"
     _never_resumes(log, e["t"])
 
