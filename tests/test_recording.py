@@ -30,12 +30,17 @@ from companion.recording import (
     EstimateRecord, EventRecord, RawRecord, Recorder, RecorderConfig, SetpointRecord, inspect_recording,
     read_recording, recording_metadata,
 )
+from companion.core import CompanionCore
+from companion.flight import FailsafeConfig, MissionConfig
 from companion.replay import add_measurements, replay
 from estimator import (
     AttitudeSample, Estimator, EstimatorConfig, FixQuality, GnssFix, ImuSample, MagSample, NavState, synthetic,
 )
+from links import FcStatus
 from links.base import Chunk
-from offboard import PilotCommand
+from offboard import (
+    GeometricConfig, GeometricController, HoverTrajectory, Pilot, PilotCommand, PilotConfig, ThrustModel, VehicleParams,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 GNSS_LATENCY = 0.2
@@ -539,3 +544,76 @@ def test_default_config_replays_exactly_with_the_diagonal(tmp_path):
     assert "covariance" not in res.max_abs_diff and res.max_abs_diff["covariance_diagonal"] == 0.0
     last = [r for r in read_recording(f.path) if isinstance(r, EstimateRecord)][-1]
     assert last.covariance is None and last.covariance_diagonal.shape == (15,)
+
+
+# --- replay of the companion core: setpoints and decisions -------------------------------
+
+class _HeartbeatDecoder:
+    """Test-local FC heartbeat: b"A" or b"D" (armed / disarmed) followed by the mode name."""
+
+    counters: dict = {}
+
+    def decode(self, t: float, data: bytes) -> list:
+        return [FcStatus(t, data[:1] == b"A", data[1:].decode(), 0, 0)]
+
+
+def _replay_core(settle_s: float = 0.5):
+    params = VehicleParams()
+    pilot = Pilot(GeometricController(params, GeometricConfig()), params, ThrustModel(),
+                  Estimator(EstimatorConfig(gnss_latency_s=GNSS_LATENCY, history_margin_s=0.15)),
+                  PilotConfig(solve_budget_ms=None))
+    mission = MissionConfig(start="auto", settle_s=settle_s, stream_before_offboard_s=0.3, command_retry_s=0.1,
+                            ready_heading_sigma_deg=30.0, min_start_fix="none")
+    failsafe = FailsafeConfig(min_flight_fix="none", tracking_error_max_m=100.0)
+    return CompanionCore(pilot, HoverTrajectory((0.0, 0.0, 1.0), 3.0), mission, failsafe, heartbeat_timeout_s=2.0)
+
+
+def _core_flight(path: Path, seconds: float = 8.0):
+    """The service's order of recording around a core (``Service.tick``): chunks as
+    ingested; per tick the estimate, the setpoint flown, the event. The FC obeys."""
+    run = synthetic.generate(synthetic.SyntheticSpec(duration=seconds, gnss_latency=GNSS_LATENCY, seed=3))
+    core, live = _replay_core(), make_decoders()
+    rec = Recorder(path, {"config": {}}, clock=SimClock(), config=RecorderConfig(fsync=False))
+    armed, mode, k, seen = False, "POSCTL", 0, Counter()
+
+    def chunk(link: str, t: float, data: bytes, decoder) -> None:
+        c = Chunk(link, t, data, tuple(decoder.decode(t, data)))
+        rec.chunk(c)
+        for m in c.measurements:
+            core.ingest(m, t)
+
+    for arrival, sample in run.events:
+        while k * TICK < arrival:
+            t = k * TICK
+            if k % 10 == 0:
+                chunk("hb", t, (b"A" if armed else b"D") + mode.encode(), _HeartbeatDecoder())
+            a = core.tick(t)
+            if a.estimate is not None:
+                rec.estimate(t, a.estimate)
+            if a.setpoint is not None and a.setpoint.command is not None:
+                rec.setpoint(a.setpoint.command)
+                seen["setpoints"] += 1
+            if a.event is not None:
+                rec.event(t, a.event.kind, a.event.detail)
+                seen[a.event.kind] += 1
+            armed = armed or "arm" in a.commands
+            mode = "OFFBOARD" if armed and "start_offboard" in a.commands else mode
+            k += 1
+        chunk(LINK[type(sample)], arrival, pack(sample), live[LINK[type(sample)]])
+    assert rec.close(timeout=60.0)
+    return seen
+
+
+def test_replay_of_a_core_reproduces_setpoints_and_decisions_and_detects_a_change(tmp_path):
+    path = tmp_path / "core.mcap"
+    seen = _core_flight(path)
+    assert seen["takeoff"] == 1 and seen["setpoints"] > 100
+    decoders = {**make_decoders(), "hb": _HeartbeatDecoder()}
+    res = replay(path, decoders, core=_replay_core())
+    assert res.identical, res.first_divergence
+    assert res.setpoints == res.setpoints_exact == seen["setpoints"] and res.setpoints_overrun == 0
+    assert res.decisions == res.decisions_exact >= 4 and res.exact == res.estimates > 100
+    # A director configured otherwise (settle 0.6 s) flies another reference: caught.
+    res = replay(path, {**make_decoders(), "hb": _HeartbeatDecoder()}, core=_replay_core(settle_s=0.6))
+    assert not res.identical and res.first_divergence is not None
+    assert res.exact == res.estimates  # the estimator saw the same data
