@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,21 +24,22 @@ from sitl import (
     thrust_identification_flight,
 )
 from sitl.faults import FaultConfig, FaultInjector, fault_metrics, parse_fault
-from sitl.lockstep import CompanionView, LockstepConfig, flight_metrics, fly
 
 from .config import CONFIG_DIR, apply_overrides, build, load_toml, merge
-from .flight import FailsafeConfig, Observation, check_flight
+from .flight import FailsafeConfig, MissionConfig
+from .lockstep import LockstepConfig, flight_metrics, fly
 from .trajectories import library_config, load_trajectory, make_trajectory  # noqa: F401 (re-exported)
 
 DEFAULT_FILES = ("vehicle.toml", "sitl.toml", "estimator.toml", "controller.toml")
-# The service's file, of which experiments take the failsafe rules' settings only.
+# The service's file, of which experiments take the mission's take-off and the failsafe
+# rules' settings (a lockstep mission always starts itself).
 SERVICE_FILE = "companion.toml"
 
 
 @dataclass(frozen=True)
 class ExperimentSettings:
     """Everything a lockstep experiment is built from; one TOML table per field.
-    ``failsafe`` defaults to the service's ``[failsafe]`` (``config/companion.toml``)."""
+    ``mission`` and ``failsafe`` default to the service's (``config/companion.toml``)."""
 
     vehicle: VehicleParams = field(default_factory=VehicleParams)
     thrust: ThrustModel = field(default_factory=ThrustModel)
@@ -46,6 +48,7 @@ class ExperimentSettings:
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     geometric: GeometricConfig = field(default_factory=GeometricConfig)
     mpc: MpcConfig = field(default_factory=MpcConfig)
+    mission: MissionConfig = field(default_factory=MissionConfig)
     failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
     faults: FaultConfig = field(default_factory=FaultConfig)
 
@@ -53,7 +56,7 @@ class ExperimentSettings:
 def load_settings(
     extra: list[Path] = (), sim_overrides: list[str] = (), overrides: list[str] = (), world_overrides: list[str] = ()
 ) -> ExperimentSettings:
-    """Defaults from ``config/`` (and the service's ``[failsafe]`` table) merged with
+    """Defaults from ``config/`` (and the service's ``[mission]`` and ``[failsafe]`` tables) merged with
     ``extra`` files, then ``--noise`` overrides
     (keys relative to ``[sim]``) and general overrides (dotted from the top).
 
@@ -62,7 +65,8 @@ def load_settings(
     The table is validated after each file is merged in, so an error names the file that made it invalid.
     """
     service = CONFIG_DIR / SERVICE_FILE
-    table: dict = {"failsafe": load_toml(service).get("failsafe", {})}
+    service_table = load_toml(service)
+    table: dict = {name: service_table.get(name, {}) for name in ("mission", "failsafe")}
     build(ExperimentSettings, table, str(service))
     for path in [CONFIG_DIR / name for name in DEFAULT_FILES] + list(extra):
         t = load_toml(path)
@@ -124,31 +128,13 @@ def make_pilot(controller: str, settings: ExperimentSettings, with_estimator: bo
                  PilotConfig(solve_budget_ms=None, fallback=settings.geometric))
 
 
-class FailsafeSupervisor:
-    """The service's in-flight failsafe rules (``companion.flight.check_flight``) as a
-    lockstep supervisor, with the degraded-fix timer they keep between ticks."""
-
-    def __init__(self, config: FailsafeConfig) -> None:
-        self.config = config
-        self._degraded_since: float | None = None
-
-    def __call__(self, view: CompanionView) -> tuple[str, str] | None:
-        o = Observation(t=view.t, fc_connected=view.fc_connected, fc_armed=view.fc_armed,
-                        fc_offboard=view.fc_offboard, last_imu_t=view.last_imu_t, last_gnss_t=view.last_gnss_t,
-                        gnss_fix=view.gnss_fix, mag_seen=True, state=view.state,
-                        consecutive_fallbacks=view.consecutive_fallbacks)
-        failure, self._degraded_since = check_flight(o, self.config, view.reference_position, self._degraded_since)
-        return failure
-
-
 def _fly(traj, settings: ExperimentSettings, controller: str, state_source: str, with_estimator: bool, seed: int,
          faults: FaultInjector | None = None):
-    """One lockstep flight; with ``faults``, under the service's failsafe rules."""
+    """One lockstep flight through the companion core, under the service's mission and failsafe rules."""
     return fly(
-        traj, settings.sim, make_pilot(controller, settings, with_estimator),
-        estimator_latency=_estimator_latency(settings), state_source=state_source,
+        traj, settings.sim, make_pilot(controller, settings, with_estimator), mission=settings.mission,
+        failsafe=settings.failsafe, estimator_latency=_estimator_latency(settings), state_source=state_source,
         seed=seed, config=settings.lockstep, faults=faults,
-        supervisor=FailsafeSupervisor(settings.failsafe) if faults is not None else None,
     )
 
 
@@ -163,8 +149,7 @@ def fly_experiment(traj, settings: ExperimentSettings, controller: str, state_so
                    fault_specs: tuple[str, ...] | list[str] = ()):
     """One closed-loop flight: ``(metrics, FlightLog)``. With ``fault_specs``
     (``KIND@T[:DURATION][=MAGNITUDE]``, see ``sitl.faults``; a bad one is a ValueError
-    before anything flies) the flight runs under the service's failsafe rules
-    and the metrics add ``faults``, ``failsafe_events``, ``fc_final_mode`` and the
+    before anything flies) the metrics add ``faults``, ``failsafe_events``, ``fc_final_mode`` and the
     ``fault_<i>_*`` keys."""
     faults = tuple(parse_fault(spec, settings.faults) for spec in fault_specs)
     injector = FaultInjector(faults, settings.faults, seed, settings.sim.gnss.frame) if faults else None

@@ -7,8 +7,9 @@
 (``Observation``): it returns the new phase, what to send (a trajectory to track, or
 nothing) and the FC commands to issue. It never touches a link, so every transition and
 every failsafe is unit-testable without threads or sockets.
-The in-flight rules are the pure function ``check_flight``; ``companion fly --fault`` runs
-the same function as its lockstep supervisor, so a fault flown there fails safe as the service would.
+The in-flight rules are the pure function ``check_flight``. The director is driven by the
+companion core (``companion.core``) on the vehicle, in lockstep and in replay alike, so a
+fault flown in lockstep fails safe as the service would.
 
 Failsafes hand control back to the FC and never resume: once in FAILSAFE the service sends
 no setpoint again until it is restarted, and a service started while the vehicle is
@@ -31,7 +32,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from estimator import FixQuality, NavState
-from offboard import ChainedTrajectory, PositionTable, TimeAllocation, Trajectory, climb_settle_fly, plan_min_snap
+from estimator import quaternion as quat
+from offboard import (
+    ChainedTrajectory, PolynomialTrajectory, PositionTable, TimeAllocation, Trajectory, climb_settle_fly,
+    min_snap_coefficients, plan_min_snap,
+)
 
 
 class Phase(enum.Enum):
@@ -48,6 +53,10 @@ class Phase(enum.Enum):
 
 
 FLYING_PHASES = (Phase.TAKEOFF, Phase.FLYING, Phase.HOVERING)
+
+# The take-off is planned from where the vehicle was when it became ready; moved farther
+# than this before it takes off, it is planned again from where it is.
+REPLAN_DISTANCE_M = 0.25
 
 # GGA's fix-quality codes are not ordered by accuracy (4 fixed, 5 float): rank them.
 FIX_RANK = {"none": 0, "single": 1, "dgps": 2, "rtk_float": 3, "rtk_fixed": 4}
@@ -71,9 +80,15 @@ class MissionConfig:
     # switches the FC to offboard.
     start: str = field(default="rc", metadata={"choices": ("auto", "rc")})
     ready_heading_sigma_deg: float = field(default=2.0, metadata={"range": (0.1, 30.0), "unit": "deg"})
+    # Ready anyway after this long aligning with an estimate and the start fix, whatever the
+    # heading σ (the event says which). None: wait for the σ (the vehicle). Experiments set
+    # it, as an impatient operator would, so that a noisy sensor case still flies.
+    ready_timeout_s: float | None = field(default=None, metadata={"range": (0.0, 3600.0), "unit": "s"})
     min_start_fix: str = field(default="rtk_fixed", metadata={"choices": tuple(FIX_RANK)})
     takeoff_speed: float = field(default=1.0, metadata={"range": (0.1, 5.0), "unit": "m/s"})
     takeoff_accel: float = field(default=1.5, metadata={"range": (0.1, 10.0), "unit": "m/s^2"})
+    # The take-off turns from the vehicle's heading to the trajectory's at most this fast.
+    takeoff_yaw_rate_deg: float = field(default=45.0, metadata={"range": (1.0, 360.0), "unit": "deg/s"})
     settle_s: float = field(default=2.0, metadata={"range": (0.0, 30.0), "unit": "s"})
     hover_after_s: float = field(default=2.0, metadata={"range": (0.0, 60.0), "unit": "s"})
     arming_timeout_s: float = field(default=10.0, metadata={"range": (1.0, 120.0), "unit": "s"})
@@ -101,7 +116,9 @@ class Observation:
 
     t: float
     fc_connected: bool
-    fc_armed: bool
+    # None until a heartbeat has told the FC's armed state: "not known" must never read
+    # as "disarmed" (a vehicle armed before the service started would then be flown).
+    fc_armed: bool | None
     fc_offboard: bool
     last_imu_t: float | None
     last_gnss_t: float | None
@@ -124,10 +141,33 @@ class Decision:
     event: tuple[str, dict] | None = None
 
 
-def takeoff_trajectory(ground: np.ndarray, start: np.ndarray, yaw: float, config: MissionConfig) -> Trajectory:
-    """Rest-to-rest climb from ``ground`` (3,) ENU to ``start`` (3,), holding ``yaw``."""
+# Peak rate of the rest-to-rest minimum-snap step over one segment: 35/16 of its mean rate.
+_MIN_SNAP_PEAK_RATE = 35.0 / 16.0
+
+
+def takeoff_trajectory(ground: np.ndarray, start: np.ndarray, yaw: float, config: MissionConfig,
+                       yaw_from: float | None = None) -> Trajectory:
+    """Rest-to-rest climb from ``ground`` (3,) ENU to ``start`` (3,), ending at ``yaw``.
+
+    ``yaw_from``: the vehicle's heading on the ground; the climb turns from it to ``yaw``
+    the short way round, smoothly (minimum snap, rest to rest) and no faster than
+    ``takeoff_yaw_rate_deg`` (the climb is slowed if the turn needs longer): never a yaw
+    step in the reference. None holds ``yaw`` throughout."""
     alloc = TimeAllocation(v_max=config.takeoff_speed, a_max=config.takeoff_accel)
-    return plan_min_snap(np.array([ground, start]), alloc, yaw=yaw, name="takeoff")
+    climb = plan_min_snap(np.array([ground, start]), alloc, yaw=yaw, name="takeoff")
+    if yaw_from is None:
+        return climb
+    turn = float(quat.wrap_angle(yaw - yaw_from))
+    T = max(climb.duration, _MIN_SNAP_PEAK_RATE * abs(turn) / math.radians(config.takeoff_yaw_rate_deg))
+    durations = np.array([T])
+    spline = lambda w: dataclasses.replace(climb.position, coeffs=min_snap_coefficients(w, durations),  # noqa: E731
+                                           durations=durations)
+    position = spline(np.array([ground, start]))
+    # From the heading equivalent to the vehicle's that ends exactly at ``yaw``.
+    heading = spline(np.array([[yaw - turn], [yaw]]))
+    traj = PolynomialTrajectory(position, heading, name="takeoff")
+    traj.gravity = climb.gravity
+    return traj
 
 
 class FlightDirector:
@@ -149,6 +189,8 @@ class FlightDirector:
         self._last_command_t = -math.inf
         self._degraded_since: float | None = None
         self._seen_disarmed = False
+        self._reference: PositionTable | None = None
+        self._planned_ground = np.zeros(3)
 
     def _to(self, t: float, phase: Phase, reason: str, **detail) -> Decision:
         self.phase, self.phase_t = phase, t
@@ -172,21 +214,25 @@ class FlightDirector:
 
     def step(self, o: Observation) -> Decision:
         t, m = o.t, self.mission
-        if not o.fc_armed:
+        if o.fc_armed is False:
             self._seen_disarmed = True
         if self.phase in FLYING_PHASES:
             failure = self._check_flight(o)
             if failure is not None:
                 return self._fail(t, *failure)
         if self.phase == Phase.WAITING:
-            if o.fc_connected and o.fc_armed and not self._seen_disarmed:
+            if o.fc_armed and not self._seen_disarmed:
                 return self._fail(t, "fc", "vehicle already armed when the service started")
-            sensors = (o.fc_connected and o.last_imu_t is not None and o.last_gnss_t is not None and o.mag_seen)
+            sensors = (o.fc_connected and o.fc_armed is False and o.last_imu_t is not None and o.last_gnss_t is not None and o.mag_seen)
             return self._to(t, Phase.ALIGNING, "sensors present") if sensors else Decision(self.phase)
         if self.phase == Phase.ALIGNING:
             s = o.state
-            if s is not None and s.heading_sigma <= math.radians(m.ready_heading_sigma_deg) and fix_rank(o.gnss_fix) >= FIX_RANK[m.min_start_fix]:
-                return self._to(t, Phase.READY, "aligned", heading_sigma_deg=math.degrees(s.heading_sigma))
+            if s is not None and fix_rank(o.gnss_fix) >= FIX_RANK[m.min_start_fix]:
+                converged = s.heading_sigma <= math.radians(m.ready_heading_sigma_deg)
+                if converged or (m.ready_timeout_s is not None and t - self.phase_t >= m.ready_timeout_s):
+                    self._plan(s)
+                    return self._to(t, Phase.READY, "aligned" if converged else "alignment timeout",
+                                    heading_sigma_deg=math.degrees(s.heading_sigma))
             return Decision(self.phase)
         if self.phase == Phase.READY:
             if m.start == "auto":
@@ -222,16 +268,26 @@ class FlightDirector:
             return Decision(self.phase, commands=("land",) if self._retry(t) else ())
         return Decision(self.phase)
 
-    def _start_takeoff(self, o: Observation, reason: str) -> Decision:
+    def _plan(self, s: NavState) -> None:
+        """The take-off from the vehicle's state ``s`` on the ground (position, heading), the
+        whole flight as one reference and its position table: built once the vehicle is
+        ready, so that the take-off tick only starts the clock (planning and the table cost
+        ~130 ms, a dozen ticks)."""
         start = self.trajectory.sample(0.0)
-        s = o.state
-        self.takeoff = takeoff_trajectory(s.p, start.p[0], float(start.yaw[0]), self.mission)
+        heading = float(quat.to_euler(np.asarray(s.q, dtype=float))[2])
+        self.takeoff = takeoff_trajectory(s.p, start.p[0], float(start.yaw[0]), self.mission, yaw_from=heading)
         self.flight = climb_settle_fly(self.takeoff, self.mission.settle_s, self.trajectory)
+        self._reference = PositionTable(self.flight)
+        self._planned_ground = np.array(s.p, dtype=float)
+
+    def _start_takeoff(self, o: Observation, reason: str) -> Decision:
+        replanned = float(np.linalg.norm(o.state.p - self._planned_ground)) > REPLAN_DISTANCE_M
+        if replanned:  # carried elsewhere after it was ready (RC start): plan again, in this tick
+            self._plan(o.state)
         self._flight_t0 = o.t
         # Exact, not the first tick after it: tracking is scored on this clock.
         self.trajectory_t0 = o.t + self.flight.start_of(2)
-        self._reference = PositionTable(self.flight)
-        d = self._to(o.t, Phase.TAKEOFF, reason, takeoff_s=self.takeoff.duration)
+        d = self._to(o.t, Phase.TAKEOFF, reason, takeoff_s=self.takeoff.duration, replanned=replanned)
         return Decision(Phase.TAKEOFF, track=(self.flight, 0.0), event=d.event)
 
     def _check_flight(self, o: Observation) -> tuple[str, str] | None:

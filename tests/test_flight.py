@@ -101,10 +101,47 @@ def test_not_ready_until_heading_converged_and_rtk_fixed():
     assert d.phase == Phase.READY
 
 
+def test_ready_timeout_starts_on_a_heading_that_never_converges_only_when_configured():
+    wide = _state(heading_sigma=np.radians(5.0))
+    d = _director()
+    for k in range(3000):
+        d.step(_obs(0.01 * k, state=wide))
+    assert d.phase == Phase.ALIGNING  # the vehicle's default: wait for the σ
+    d = _director(replace(MISSION, ready_timeout_s=20.0))
+    for k in range(3000):
+        dec = d.step(_obs(0.01 * k, state=wide))
+        if d.phase == Phase.READY:
+            break
+    assert dec.event[0] == "ready" and dec.event[1]["reason"] == "alignment timeout"
+    assert 20.0 <= 0.01 * k <= 20.02
+
+
 def test_refuses_to_fly_a_vehicle_already_armed_at_start():
     d = _director()
     dec = d.step(_obs(0.0, armed=True, offboard=True))
     assert d.phase == Phase.FAILSAFE and "already armed" in d.failsafe_reason and dec.commands == ()
+
+
+@pytest.mark.parametrize("connected_before", [False, True])
+def test_ticks_before_the_first_heartbeat_do_not_count_as_disarmed(connected_before):
+    """The service ticks at once; until a heartbeat the FC's armed state is unknown. An
+    armed first heartbeat must still be refused, and nothing is ever sent to arm or fly."""
+    d = _director()
+    for k in range(100):  # 1 s with every sensor present but no heartbeat through yet
+        dec = d.step(replace(_obs(0.01 * k), fc_connected=connected_before, fc_armed=None))
+        assert d.phase == Phase.WAITING and not dec.commands and dec.track is None and not dec.idle
+    decisions = [d.step(_obs(1.0 + 0.01 * k, armed=True, offboard=True)) for k in range(500)]
+    assert d.phase == Phase.FAILSAFE and "already armed" in d.failsafe_reason
+    assert not any(dec.commands or dec.track or dec.idle for dec in decisions)
+
+
+def test_a_disarmed_first_heartbeat_after_unknown_ticks_proceeds():
+    d = _director()
+    for k in range(100):
+        d.step(replace(_obs(0.01 * k), fc_armed=None))
+    assert d.phase == Phase.WAITING
+    _, decisions = _fly_to(d, Phase.TAKEOFF)
+    assert any("arm" in dec.commands for dec in decisions)
 
 
 @pytest.mark.parametrize("fault, action", [
@@ -152,3 +189,29 @@ def test_arming_refused_gives_up_without_flying():
         dec = d.step(_obs(t + 0.01 * k))  # the FC never arms
     assert d.phase == Phase.FAILSAFE and "refused" in d.failsafe_reason
     assert d.step(_obs(t + 5.0)).commands == ()
+
+
+@pytest.mark.parametrize("heading_deg", [90.0, -170.0, 0.0])
+def test_takeoff_turns_from_the_vehicles_heading_to_the_trajectorys_within_the_rate_limit(heading_deg):
+    """PX4 spawns facing north while hover/line face east: the climb starts at the vehicle's
+    heading and ends at the trajectory's, smoothly, never a yaw step."""
+    from estimator import quaternion as quat
+
+    h = np.radians(heading_deg)
+    q = np.array([np.cos(h / 2), 0.0, 0.0, np.sin(h / 2)])
+    d = _director()
+    armed = offboard = False
+    t = 0.0
+    while d.phase != Phase.TAKEOFF:
+        dec = d.step(_obs(t, armed=armed, offboard=offboard, state=replace(_state(), q=q)))
+        armed = armed or "arm" in dec.commands
+        offboard = offboard or "start_offboard" in dec.commands
+        t += 0.01
+    times = np.linspace(0.0, d.takeoff.duration, 2001)
+    ref = d.takeoff.flat(times)
+    assert quat.wrap_angle(ref.yaw[0] - h) == pytest.approx(0.0, abs=1e-9)
+    assert quat.wrap_angle(ref.yaw[-1] - TRAJ.sample(0.0).yaw[0]) == pytest.approx(0.0, abs=1e-9)
+    assert np.max(np.abs(np.diff(ref.yaw))) < np.radians(1.0)  # continuous
+    assert np.max(np.abs(ref.yaw_rate)) <= np.radians(MISSION.takeoff_yaw_rate_deg) + 1e-9
+    assert abs(ref.yaw_rate[0]) < 1e-9 and abs(ref.yaw_rate[-1]) < 1e-9  # rest to rest
+    np.testing.assert_allclose(ref.p[-1], [0, 0, 1.0], atol=1e-9)

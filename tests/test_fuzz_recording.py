@@ -38,8 +38,9 @@ from test_fuzz_nmea import fast
 
 from companion.recording import (
     MAX_CHUNK_BYTES, EstimateRecord, EventRecord, RawRecord, Recorder, RecorderConfig, SetpointRecord,
-    inspect_recording, read_recording, recording_metadata, replay,
+    inspect_recording, read_recording, recording_metadata,
 )
+from companion.replay import replay
 from estimator import NavState
 from links.base import Chunk
 from links import FcDecoder

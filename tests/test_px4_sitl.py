@@ -27,10 +27,6 @@ PX4_DIR = Path(__file__).resolve().parents[2] / "shared" / "px4-sitl"
 
 needs_px4 = pytest.mark.skipif(not (PX4_DIR / "bin" / "px4").is_file(), reason=f"no PX4 SITL in {PX4_DIR}")
 
-MPC_LAG = pytest.mark.xfail(
-    strict=False, reason="the MPC does not model PX4's ~90/190 ms rate-loop lag yet: it diverges on take-off "
-                         "(issue 11 item 3)")
-
 # One lap of the race track (its first 7 gates) at what the SIH airframe can fly: 20 N on
 # 1 kg leaves ~10 m/s² of horizontal acceleration; 31 s.
 RACE_LAP = {"v_max": 5.0, "a_max": 4.0, "thrust_max": 17.5}
@@ -109,7 +105,6 @@ def test_px4_parameters_hold_after_the_reboot(tmp_path):
 
 @needs_px4
 @pytest.mark.slow
-@MPC_LAG
 def test_hover_completes(tmp_path):
     result = _flight(tmp_path, "hover", timeout=120.0)
     assert result["completed"], (result["phase"], result["failsafe_reason"], result["px4_modes"])
@@ -120,7 +115,6 @@ def test_hover_completes(tmp_path):
 
 @needs_px4
 @pytest.mark.slow
-@MPC_LAG
 def test_line_completes(tmp_path):
     result = _flight(tmp_path, "line", timeout=120.0)
     assert result["completed"], (result["phase"], result["failsafe_reason"], result["px4_modes"])
@@ -131,7 +125,6 @@ def test_line_completes(tmp_path):
 
 @needs_px4
 @pytest.mark.slow
-@MPC_LAG
 def test_race_lap_slowed_completes(tmp_path):
     gates = library_config().race.gates[:7]
     result = _flight(tmp_path, "race", overrides={**RACE_LAP, "gates": gates}, timeout=150.0)
@@ -169,7 +162,6 @@ def _modes(events: list[dict]) -> list[tuple[float, str]]:
 
 @needs_px4
 @pytest.mark.slow
-@MPC_LAG
 def test_gnss_outage_hands_px4_a_hold(tmp_path):
     """The RTK receiver unplugged 4 s after arming for longer than the GNSS timeout: the
     service fails safe to the FC's position hold, and PX4 says it is in AUTO.LOITER."""
