@@ -932,6 +932,10 @@ def _json_entries(entries: Mapping[str, str]) -> Iterator[tuple[str, Any]]:
             continue
 
 
+TIMELINE_MAX = 500
+"""Events ``inspect_recording`` lists (a flight has tens; a flapping link could have many)."""
+
+
 def inspect_recording(path: str | Path) -> dict:
     """Summary of a recording for ``companion inspect``: ``duration_s`` (first to last
     record time), ``records`` per topic, ``links`` (chunks and bytes per link),

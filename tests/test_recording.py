@@ -228,13 +228,13 @@ def test_replay_reproduces_every_estimate_exactly(flight):
 
 
 def test_replay_detects_a_divergence(flight):
-    """Negative controls: without the magnetometer the filter never aligns; with another
-    configuration the estimates differ."""
+    """Negative controls: without the magnetometer the filter aligns another way (in motion,
+    from GNSS) and its estimates differ; with another configuration they differ too."""
     decoders = make_decoders()
     del decoders["mag"]
     res = replay(flight.path, decoders, fresh_estimator(flight.path))
     assert res.skipped_chunks == {"mag": flight.chunks["mag"]}
-    assert not res.identical and res.no_state == res.estimates
+    assert not res.identical and res.exact < res.estimates
     other = Estimator(EstimatorConfig(gnss_latency_s=GNSS_LATENCY, history_margin_s=0.15, attitude_interval_s=0.08))
     res = replay(flight.path, make_decoders(), other)
     assert not res.identical and res.exact < res.estimates
