@@ -10,9 +10,11 @@ when it decided something (``/event``), and the ticks that left none changed not
 a later decision depends on. Compared: each estimate (every recorded field), each
 setpoint (every field of the ``PilotCommand`` but ``solve_ms``, a wall time), each phase
 or failsafe event (kind and detail). A live tick flown on the fallback because its solve
-overran the wall-clock budget cannot be reproduced (the replayed solve takes its own
-time), nor a later fallback tick whose controller state those ticks changed: they are
-counted as ``setpoints_overrun`` and not held against the replay.
+overran the wall-clock budget (the replayed solve takes its own time) is replayed as an
+overrun (``Pilot.overrun_next``) where the recording shows a fallback setpoint, so the
+controller, the fallback and the observer go on from what was flown; such ticks are
+counted (with the ticks a failed solve put on the fallback) in ``setpoints_fallback`` and
+compared like any other.
 """
 from __future__ import annotations
 
@@ -47,7 +49,7 @@ class ReplayResult:
     reproduced bit-for-bit (every recorded field equal); ``no_state``: how often the
     replayed estimator had no state there; ``max_abs_diff``: per field over the estimates
     it had (``covariance`` only if recorded in full). With a core: ``setpoints`` /
-    ``setpoints_exact`` / ``setpoints_overrun`` and ``decisions`` / ``decisions_exact``
+    ``setpoints_exact`` / ``setpoints_fallback`` and ``decisions`` / ``decisions_exact``
     (module docstring); ``first_divergence`` the first setpoint or decision that differed.
     ``chunks`` / ``bytes`` per link fed, ``skipped_chunks`` per link without a decoder,
     ``measurements`` per type fed to the estimator, ``decoder_counters`` after the replay.
@@ -62,7 +64,7 @@ class ReplayResult:
     max_abs_diff: dict[str, float] = field(default_factory=dict)
     setpoints: int = 0
     setpoints_exact: int = 0
-    setpoints_overrun: int = 0
+    setpoints_fallback: int = 0
     decisions: int = 0
     decisions_exact: int = 0
     first_divergence: dict | None = None
@@ -85,17 +87,17 @@ class ReplayResult:
 
     @property
     def identical(self) -> bool:
-        """Something was compared, and every estimate, setpoint (but overruns) and decision
+        """Something was compared, and every estimate, setpoint and decision
         was reproduced exactly."""
         return (self.compared > 0 and self.exact == self.estimates and self.decisions_exact == self.decisions
-                and self.setpoints_exact + self.setpoints_overrun == self.setpoints)
+                and self.setpoints_exact == self.setpoints)
 
     def summary(self) -> dict:
         """The scalar results (for JSON output)."""
         return {"estimates": self.estimates, "exact": self.exact, "identical": self.identical,
                 "compared": self.compared, "no_state": self.no_state, "max_abs_diff": self.max_abs_diff,
                 "setpoints": self.setpoints, "setpoints_exact": self.setpoints_exact,
-                "setpoints_overrun": self.setpoints_overrun, "decisions": self.decisions,
+                "setpoints_fallback": self.setpoints_fallback, "decisions": self.decisions,
                 "decisions_exact": self.decisions_exact, "first_divergence": self.first_divergence,
                 "chunks": self.chunks, "skipped_chunks": self.skipped_chunks,
                 "measurements": self.measurements, "decoder_counters": self.decoder_counters,
@@ -158,13 +160,17 @@ def _as_recorded(detail: dict) -> dict:
 class _Comparison:
     """The core's side of a replay: ticks where the service ticked, and what they decided."""
 
-    def __init__(self, core: CompanionCore, res: ReplayResult) -> None:
+    def __init__(self, core: CompanionCore, res: ReplayResult, fallback_ticks: set[float]) -> None:
         self.core, self.res = core, res
         self.last = None  # the Actions of the latest replayed tick
-        self._overran = False  # a live overrun was seen: the fallback's state differs from here on
+        self._fallback_ticks = fallback_ticks  # ticks the live pilot flew on the fallback
 
     def tick(self, t: float):
         if self.last is None or self.last.t != t:
+            if t in self._fallback_ticks:
+                # A failed solve fails again and says so first; a solve that only overran live
+                # is taken as overrun here too.
+                self.core.pilot.overrun_next()
             self.last = self.core.tick(t)
         return self.last
 
@@ -176,14 +182,10 @@ class _Comparison:
         self.res.setpoints += 1
         a = self.last
         cmd = a.setpoint.command if a is not None and a.t == r.t and a.setpoint is not None else None
+        if r.source == "fallback":
+            self.res.setpoints_fallback += 1
         if cmd is not None and all(_same(getattr(r, f), getattr(cmd, f)) for f in _SETPOINT_FIELDS):
             self.res.setpoints_exact += 1
-        elif cmd is not None and r.source == "fallback" and (cmd.source != "fallback" or self._overran):
-            # Flown live on the fallback because the solve overran the wall-clock budget (the
-            # replayed pilot has none; a failed solve would fail again), or on a fallback
-            # whose state such ticks had changed.
-            self._overran = True
-            self.res.setpoints_overrun += 1
         else:
             self._diverged(r.t, "setpoint", {f: np.asarray(getattr(r, f)).tolist() if f != "source" else r.source
                                              for f in _SETPOINT_FIELDS},
@@ -211,14 +213,16 @@ def replay(path: str | Path, decoders: Mapping[str, Decoder], estimator=None, *,
     if (core is None) == (estimator is None):
         raise ValueError("replay needs an estimator or a core, not both")
     res = ReplayResult()
-    cmp = _Comparison(core, res) if core is not None else None
+    reader = read_recording(path)
+    records = list(reader)
+    fallback_ticks = {r.t for r in records if isinstance(r, SetpointRecord) and r.source == "fallback"}
+    cmp = _Comparison(core, res, fallback_ticks) if core is not None else None
     chunks, nbytes, skipped, kinds = Counter(), Counter(), Counter(), Counter()
     diff: dict[str, float] = {}
     times: list[float] = []
     rec_rows: list[dict] = []
     rep_rows: list[dict | None] = []
-    reader = read_recording(path)
-    for r in reader:
+    for r in records:
         if isinstance(r, RawRecord):
             decoder = decoders.get(r.link)
             if decoder is None:

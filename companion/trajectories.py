@@ -8,6 +8,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import logging
+import math
 import os
 import sys
 import time
@@ -39,6 +40,7 @@ PLANNED_ONCE = ("race",)
 # A plan is kept only if its CSV reads back this close to it (else it is planned every time).
 _CACHE_POSITION_TOL_M = 1e-3
 _CACHE_ATTITUDE_TOL_DEG = 0.1
+_CACHE_DT_S = 0.01  # the longest sample period of the cached CSV
 
 
 def trajectory_cache_dir() -> Path:
@@ -85,7 +87,8 @@ def make_trajectory(name: str, mode: int = 1, **overrides) -> Trajectory:
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = path.with_suffix(f".{os.getpid()}.tmp")
-            export_csv(planned, tmp)
+            # A grid that ends on the trajectory's end, so the CSV's lap ends at rest too.
+            export_csv(planned, tmp, dt=planned.duration / math.ceil(planned.duration / _CACHE_DT_S))
         except OSError as e:  # a read-only home: plan every time, fly all the same
             log.warning("%s mode %d: cannot cache the plan in %s (%s)", name, mode, path.parent, e)
             return planned

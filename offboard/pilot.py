@@ -77,6 +77,7 @@ class Pilot:
         self.disturbance = DisturbanceEstimator(params, observer) if self._windowed else None
         self._sampler: ReferenceSampler | None = None
         self._flown_thrust: float | None = None
+        self._overrun_next = False
 
     def reset(self) -> None:
         self.controller.reset()
@@ -105,9 +106,16 @@ class Pilot:
         if self._windowed and (self._sampler is None or self._sampler.trajectory is not trajectory):
             self._sampler = ReferenceSampler(trajectory, *self.controller.reference_grid, self.params.rotor_drag)
 
+    def overrun_next(self) -> None:
+        """Take the next command's solve as over the budget whatever it took: replay uses it
+        where the live solve overran, so the fallback flies and the observer and controller
+        see what they saw live."""
+        self._overrun_next = True
+
     def command(self, t: float, tau: float, state: NavState, trajectory: Trajectory) -> PilotCommand:
         """Command for process time ``t`` at trajectory time ``tau`` from ``state``."""
         self.counters["ticks"] += 1
+        overrun, self._overrun_next = self._overrun_next, False
         w0 = time.perf_counter()
         reason = None
         try:
@@ -117,7 +125,8 @@ class Pilot:
         solve_ms = getattr(self.controller, "last_solve_ms", (time.perf_counter() - w0) * 1e3)
         if reason is None and not cmd.ok:
             reason = "solver_failure"
-        elif reason is None and self.config.solve_budget_ms is not None and solve_ms > self.config.solve_budget_ms:
+        elif reason is None and (overrun or self.config.solve_budget_ms is not None
+                                 and solve_ms > self.config.solve_budget_ms):
             reason = "overrun"
         if reason is None:
             self._on_fallback = False

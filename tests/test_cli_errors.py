@@ -106,8 +106,10 @@ def test_input_with_spaces_in_its_name_is_read(files, tmp_path):
 
 def test_ctrl_c_during_planning_is_a_clean_interruption(tmp_path):
     """The race is planned for tens of seconds; Ctrl-C there ends with rc 130 and a line."""
+    # An empty plan cache, so the race is planned, not read back.
+    env = {**ENV, "AGILE_COMPANION_CACHE": str(tmp_path / "cache")}
     proc = subprocess.Popen([sys.executable, "-m", "companion.cli", "trajectory", "race", "--mode", "3"], cwd=tmp_path,
-                            env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 60.0
         # Wait until it is planning (the progress line), then interrupt it.

@@ -112,6 +112,7 @@ def test_xsens_dot_magnetometer_through_the_mapping():
     assert norms.mean() == pytest.approx(1.244, abs=0.002) and norms.std() == pytest.approx(0.011, abs=0.003)
     log = read_csv_log(DOT, parse_columns(["xsens_dot"]))
     assert np.median(np.diff(log.imu.t)) == pytest.approx(1 / 120, rel=0.01)
-    # A straight line covers a patch of directions: the default coverage gate refuses it.
+    # A straight line turns through too few attitudes: the fit refuses it (degenerate data,
+    # or too little of the sphere covered), naming why.
     rc, _, err = _cli("calibrate-mag", "--csv", str(DOT), "--columns", "xsens_dot")
-    assert rc == 2 and "cover" in err
+    assert rc == 2 and ("cover" in err or "degenerate" in err), err

@@ -292,7 +292,9 @@ def test_mag_interference_that_persists_takes_the_heading_after_recovery(hover, 
 def test_imu_gap_beyond_the_timeout_lands(hover, settings):
     m, log = _fly(hover, settings, "imu_gap@2:0.2")
     [e] = _companion_events(m)
-    assert (e["action"], e["reason"]) == ("land", "IMU stale") and T + 0.1 - 1e-6 <= e["t"] <= T + 0.115
+    # Stale 0.1 s after the last sample, which is up to one IMU period before the gap.
+    period = 1.0 / settings.estimator.imu_rate_hz
+    assert (e["action"], e["reason"]) == ("land", "IMU stale") and T + 0.1 - period - 1e-6 <= e["t"] <= T + 0.115
     assert m["fault_0_outcome"] == "land" and m["fc_final_mode"] == "disarmed"
     _never_resumes(log, e["t"])
 

@@ -93,7 +93,7 @@ def test_replay_reproduces_estimates_setpoints_and_decisions_exactly(flight):
     assert res.estimates > 1000 and res.setpoints > 500 and res.decisions >= 6
     assert res.identical and res.exact == res.estimates, res.first_divergence
     assert res.decisions_exact == res.decisions
-    assert res.setpoints_exact + res.setpoints_overrun == res.setpoints
+    assert res.setpoints_exact == res.setpoints
 
 
 def test_inspect_reads_the_recording(flight):

@@ -697,7 +697,7 @@ def test_replay_of_a_core_reproduces_setpoints_and_decisions_and_detects_a_chang
     decoders = {**make_decoders(), "hb": _HeartbeatDecoder()}
     res = replay(path, decoders, core=_replay_core())
     assert res.identical, res.first_divergence
-    assert res.setpoints == res.setpoints_exact == seen["setpoints"] and res.setpoints_overrun == 0
+    assert res.setpoints == res.setpoints_exact == seen["setpoints"] and res.setpoints_fallback == 0
     assert res.decisions == res.decisions_exact >= 4 and res.exact == res.estimates > 100
     # A director configured otherwise (settle 0.6 s) flies another reference: caught.
     res = replay(path, {**make_decoders(), "hb": _HeartbeatDecoder()}, core=_replay_core(settle_s=0.6))

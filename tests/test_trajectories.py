@@ -21,6 +21,7 @@ from offboard import (
 )
 from offboard.csvtraj import read_columns
 from companion.experiments import make_trajectory
+from companion.trajectories import PLANNED_ONCE
 
 # Real trajectories live beside the project, never inside it (../shared/data).
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "trajectories"
@@ -143,8 +144,11 @@ def test_flatness_at_pitch_90_is_finite_and_consistent():
 def test_trajectories_start_and_end_at_rest(name, mode):
     traj = make_trajectory(name, mode)
     ref = traj.sample(np.array([0.0, traj.duration]))
+    # The race is flown from its cached rpg CSV (10 ms samples, 10 digits): its jerk is
+    # interpolated, not the plan's exact zero.
+    tol = {"j": 0.02, "omega": 2e-3} if name in PLANNED_ONCE else {}
     for field in ("v", "a", "j", "omega"):
-        assert np.abs(getattr(ref, field)).max() < 1e-6, field
+        assert np.abs(getattr(ref, field)).max() < tol.get(field, 1e-6), field
     np.testing.assert_allclose(ref.thrust, GRAVITY, atol=1e-6)
 
 
@@ -154,10 +158,11 @@ def test_race_passes_its_waypoints_and_line_its_ends():
 
     cfg = library_config().race
     wp = np.array([cfg.start, *cfg.gates, cfg.end])
-    # Every gate is passed (the planner may add waypoints of its own to stay above ground).
-    knots = race.sample(race.waypoint_times).p
-    assert np.all(np.min(np.linalg.norm(knots[None] - wp[:, None], axis=-1), axis=1) < 1e-6)
-    assert race.sample(race.times(0.005)).p[:, 2].min() >= cfg.z_min - 1e-9
+    # Every gate is passed (the planner may add waypoints of its own to stay above ground);
+    # the race flies from its cached 10 ms CSV, sampled here between its rows too.
+    p = race.sample(race.times(0.001)).p
+    assert np.all(np.min(np.linalg.norm(p[None] - wp[:, None], axis=-1), axis=1) < 0.02)
+    assert p[:, 2].min() >= cfg.z_min - 1e-6
     line = make_trajectory("line")
     np.testing.assert_allclose(line.sample(np.array([0.0, line.duration])).p, [[5, 0, 1], [-5, 0, 1]], atol=1e-9)
     np.testing.assert_allclose(make_trajectory("hover").sample(3.0).p, [[0.0, 0.0, 1.0]])
