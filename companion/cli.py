@@ -220,9 +220,14 @@ def _run(args) -> int:
         args.summary.write_text(to_json(status))
     if args.json:
         print(to_json(status))
+    signal_name = status.get("stopped_by")
     if status["phase"] != "done":  # the journal's last word: where it stopped, and why
         reason = status.get("failsafe_reason")
-        log.warning("stopped in phase %s%s", status["phase"], f" (failsafe: {reason})" if reason else "")
+        log.warning("stopped in phase %s%s%s", status["phase"], f" by {signal_name}" if signal_name else "",
+                    f" (failsafe: {reason})" if reason else "")
+    # Asked to stop: SIGTERM (systemd's stop) is a clean end, Ctrl-C the shell's 130.
+    if signal_name is not None:
+        return 130 if signal_name == "SIGINT" else 0
     return 0 if status["phase"] == "done" else 1
 
 

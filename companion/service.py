@@ -488,11 +488,20 @@ def clear_interrupted(settings: ServiceSettings) -> Path | None:
 
 
 def run_service(settings: ServiceSettings, effective: dict, trajectory, recording_path: Path | None = None) -> dict:
-    """Build and run the service; SIGINT/SIGTERM stop it cleanly."""
+    """Build and run the service; SIGINT/SIGTERM stop it cleanly (the exit summary's
+    ``stopped_by`` names the signal, None when the flight ended by itself)."""
     service = Service(settings, effective, trajectory, recording_path=recording_path)
-    previous = {sig: signal.signal(sig, lambda *_: service.stop()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    stopped_by: list[str] = []
+
+    def stop(signum, _frame) -> None:
+        stopped_by.append(signal.Signals(signum).name)
+        service.stop()
+
+    previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        return service.run()
+        status = service.run()
+        status["stopped_by"] = stopped_by[0] if stopped_by else None
+        return status
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)

@@ -213,3 +213,31 @@ def test_sitl_stops_its_children_and_cleans_up_on_a_signal(tmp_path, sig):
     assert "Traceback" not in err and "vehicle and service stopped" in err
     assert not any(Path(f"/proc/{c}").exists() for c in children)
     assert not list(tmp_path.glob("companion-sitl-*"))
+
+
+@pytest.mark.parametrize("sig,rc", [(signal.SIGINT, 130), (signal.SIGTERM, 0)])
+def test_run_stopped_by_a_signal_says_so(tmp_path, sig, rc):
+    """`companion run` waiting for its devices (none plugged in) and stopped: Ctrl-C ends
+    with 130, systemd's SIGTERM with 0, and the journal names the phase and the signal."""
+    site = tmp_path / "site.toml"
+    text = (ROOT / "config" / "companion.toml").read_text()
+    for old, new in [('trajectory = "race"', 'trajectory = "hover"'),
+                     ("/var/lib/agile-companion", str(tmp_path / "var")),
+                     ('"/dev/gnss"', f'"{tmp_path / "no-gnss"}"'), ('"/dev/mag"', f'"{tmp_path / "no-mag"}"')]:
+        assert old in text
+        text = text.replace(old, new)
+    site.write_text(text)
+    proc = subprocess.Popen([sys.executable, "-m", "companion.cli", "run", "--config", str(site)], cwd=tmp_path,
+                            env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60.0
+        seen = ""
+        while "started" not in seen and time.monotonic() < deadline and proc.poll() is None:
+            seen += proc.stderr.readline()
+        assert proc.poll() is None and "started" in seen, seen
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=30.0)
+    finally:
+        proc.kill()
+    assert proc.returncode == rc, seen + err
+    assert f"by {signal.Signals(sig).name}" in err and "Traceback" not in err, err
