@@ -360,9 +360,9 @@ class Loopback:
         return result
 
 
-def fly_loopback(trajectory_name: str, mode: int, run: LoopbackRun, *, timeout: float | None = None, **kwargs) -> dict:
-    """Fly one loopback flight into ``run.directory`` (``Loopback`` options) and score it."""
-    loop = Loopback(trajectory_name, mode, run, **kwargs)
+def fly(loop: "Loopback", timeout: float | None = None) -> "Loopback":
+    """Start ``loop``'s vehicle and service, wait for the service's flight (at most
+    ``timeout``, default the trajectory + 120 s), stop both; the loop, for scoring."""
     limit = timeout if timeout is not None else loop.trajectory.duration + 120.0
     try:
         loop.start_vehicle()
@@ -370,7 +370,12 @@ def fly_loopback(trajectory_name: str, mode: int, run: LoopbackRun, *, timeout: 
         loop.wait_service(limit - (time.monotonic() - loop.wall0))
     finally:
         loop.stop()
-    return loop.result()
+    return loop
+
+
+def fly_loopback(trajectory_name: str, mode: int, run: LoopbackRun, *, timeout: float | None = None, **kwargs) -> dict:
+    """Fly one loopback flight into ``run.directory`` (``Loopback`` options) and score it."""
+    return fly(Loopback(trajectory_name, mode, run, **kwargs), timeout).result()
 
 
 class Interrupted(Exception):

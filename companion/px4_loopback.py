@@ -26,7 +26,7 @@ from offboard import export_csv
 from sitl import DeviceFault, Px4Bridge, Px4BridgeConfig, Px4NotFound, Px4Sitl, px4_files
 
 from .config import CONFIG_DIR
-from .loopback import Loopback, LoopbackRun, _stop, free_tcp_port, write_toml
+from .loopback import Loopback, LoopbackRun, _stop, fly, free_tcp_port, write_toml
 
 PX4_DIR = Path(__file__).resolve().parents[2] / "shared" / "px4-sitl"
 """``../shared/px4-sitl`` beside the project."""
@@ -142,14 +142,7 @@ def fly_px4_loopback(trajectory_name: str, mode: int, run: LoopbackRun, *, timeo
                      **kwargs) -> dict:
     """Fly one flight against PX4 SITL into ``run.directory`` and score it; the result adds
     ``px4_modes`` (PX4's mode sequence) and ``px4_final_mode``."""
-    loop = Px4Loopback(trajectory_name, mode, run, **kwargs)
-    limit = timeout if timeout is not None else loop.trajectory.duration + 120.0
-    try:
-        loop.start_vehicle()
-        loop.start_service()
-        loop.wait_service(limit - (time.monotonic() - loop.wall0))
-    finally:
-        loop.stop()
+    loop = fly(Px4Loopback(trajectory_name, mode, run, **kwargs), timeout)
     result = loop.result()
     modes = loop.px4_modes()
     result["px4_modes"] = [f"{main}.{sub}" if sub else main for _, main, sub in modes]

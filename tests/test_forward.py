@@ -9,7 +9,6 @@ import socket
 import struct
 import threading
 import time
-from pathlib import Path
 
 import pytest
 from pymavlink import mavutil
@@ -17,7 +16,6 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from links import FcLink, FcLinkConfig, ForwardConfig, Forwarder, advance_signing, enable_signing, parse_endpoint
 
-PX4_DIR = Path(__file__).resolve().parents[2] / "shared" / "px4-sitl"
 KEY = hashlib.sha256(b"agile-companion forward key").digest()
 
 
@@ -298,18 +296,6 @@ def test_gcs_through_the_companion_against_the_virtual_vehicle():
         assert gcs.counts.get(name) == accepted[name], name
     assert fwd["to_fc"] >= 1 and fwd["gcs_refused"] == 0
 
-
-@pytest.fixture
-def px4(tmp_path):
-    if not (PX4_DIR / "bin" / "px4").is_file():
-        pytest.skip(f"no PX4 SITL in {PX4_DIR}")
-    px4_sitl = pytest.importorskip("sitl.px4_sitl")
-    sitl = px4_sitl.Px4Sitl(PX4_DIR, tmp_path / "px4")
-    sitl.start()
-    try:
-        yield sitl
-    finally:
-        sitl.stop()
 
 
 def test_gcs_through_the_companion_against_real_px4(px4):

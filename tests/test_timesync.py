@@ -8,7 +8,6 @@ import re
 import socket
 import struct
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,9 +15,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from pymavlink.generator.mavcrc import x25crc
 
 from links import ClockMapConfig, FcClock, FcDecoder, FcLink, FcLinkConfig, TimeSync, TimesyncConfig, TimesyncRequest
-from links.base import Chunk
 
-PX4_DIR = Path(__file__).resolve().parents[2] / "shared" / "px4-sitl"
 
 
 def exchange(ts: TimeSync, t_send: float, offset: float, up: float, down: float, quantum: float = 0.0) -> bool:
@@ -183,19 +180,6 @@ def test_timesync_with_the_virtual_vehicle():
         vehicle.stop()
         link.stop()
 
-
-@pytest.fixture
-def px4(tmp_path):
-    """A real PX4 SITL + SIH on a free instance (loopback); stopped (SIGINT, then SIGKILL)."""
-    if not (PX4_DIR / "bin" / "px4").is_file():
-        pytest.skip(f"no PX4 SITL in {PX4_DIR}")
-    px4_sitl = pytest.importorskip("sitl.px4_sitl")
-    sitl = px4_sitl.Px4Sitl(PX4_DIR, tmp_path / "px4")
-    sitl.start()
-    try:
-        yield sitl
-    finally:
-        sitl.stop()
 
 
 def _px4_timesync_status(sitl) -> dict[str, float]:
