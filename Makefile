@@ -17,6 +17,7 @@ demo: install
 	$(BIN)/companion sitl --trajectory race --mode 1 --delay 0.4
 
 test: install
+	$(BIN)/ruff check .
 	$(BIN)/python -m pytest
 
 bench: install

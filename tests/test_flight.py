@@ -178,7 +178,7 @@ def test_rtk_float_is_flown_but_single_for_longer_than_allowed_holds():
         d.step(_obs(t + 0.01 * k, fix=FixQuality.SINGLE, **kw))
     assert d.phase in (Phase.FLYING, Phase.HOVERING), "single for 0.4 s is tolerated"
     for k in range(40, 60):
-        dec = d.step(_obs(t + 0.01 * k, fix=FixQuality.SINGLE, **kw))
+        d.step(_obs(t + 0.01 * k, fix=FixQuality.SINGLE, **kw))
     assert d.phase == Phase.FAILSAFE and d.failsafe_reason == "RTK lost"
 
 
@@ -186,7 +186,7 @@ def test_arming_refused_gives_up_without_flying():
     d = _director(replace(MISSION, arming_timeout_s=2.0))
     t, _ = _fly_to(d, Phase.ARMING)
     for k in range(300):
-        dec = d.step(_obs(t + 0.01 * k))  # the FC never arms
+        d.step(_obs(t + 0.01 * k))  # the FC never arms
     assert d.phase == Phase.FAILSAFE and "refused" in d.failsafe_reason
     assert d.step(_obs(t + 5.0)).commands == ()
 

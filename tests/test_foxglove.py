@@ -19,8 +19,9 @@ pytest.importorskip("foxglove")
 websockets_sync = pytest.importorskip("websockets.sync.client")
 
 from companion.foxglove_bridge import (  # noqa: E402
-    CHANNELS, FoxgloveBridge, FoxgloveConfig, body_frame, ellipsoid, event_level, parse_endpoint, position_block, topic,
+    CHANNELS, FoxgloveBridge, FoxgloveConfig, body_frame, ellipsoid, event_level, parse_endpoint, position_block,
 )
+from companion.foxglove_bridge import topic as topic_of  # noqa: E402
 from companion.ground import GroundConfig, run_ground, serve_foxglove  # noqa: E402
 from estimator import quaternion  # noqa: E402
 from links.telemetry import SessionConfig, Telemetry, TelemetryConfig  # noqa: E402
@@ -192,7 +193,7 @@ def test_shipped_layout_uses_the_bridge_topics():
     layout = json.loads((ROOT / "config" / "foxglove" / "layout.json").read_text())
     vid = load_toml(ROOT / "config" / "companion.toml")["telemetry"]["vehicle_id"]
     vehicle = f"agile/{vid}"
-    served = {topic(vehicle, name) for name in CHANNELS} | {"/tf"}
+    served = {topic_of(vehicle, name) for name in CHANNELS} | {"/tf"}
     panels = layout["configById"]
     kinds = {key.split("!")[0] for key in panels}
     assert {"3D", "Plot", "RosOut"} <= kinds
