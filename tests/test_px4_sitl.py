@@ -125,8 +125,9 @@ def test_line_completes(tmp_path):
 
 @needs_px4
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason="measured: the 5 m/s lap on PX4 SIH ends in 'controller on fallback too long' "
-                                        "(hover and line complete); not yet diagnosed")
+@pytest.mark.xfail(strict=False, reason="measured: the 5 m/s lap on PX4 SIH tracks within ~5 cm for 12 s, then "
+                                        "falls behind in the climbing turn (reference z 2.1 -> 6.2 m), the MPC's "
+                                        "dynamics gap passes max_gap and it fails safe; not yet fixed")
 def test_race_lap_slowed_completes(tmp_path):
     gates = library_config().race.gates[:7]
     result = _flight(tmp_path, "race", overrides={**RACE_LAP, "gates": gates}, timeout=150.0)
