@@ -1,6 +1,8 @@
-"""Shared test fixtures: the real PX4 SITL beside the project (``../shared/px4-sitl``)."""
+"""Shared test helpers (``from conftest import ...``: pytest puts ``tests/`` on the path) and
+fixtures: the real PX4 SITL beside the project (``../shared/px4-sitl``)."""
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import pytest
@@ -22,3 +24,13 @@ def px4(tmp_path):
         yield sitl
     finally:
         sitl.stop()
+
+
+def wait_for(cond, timeout_s: float, step_s: float = 0.02) -> bool:
+    """Poll ``cond`` until it holds or ``timeout_s`` passed; its last value."""
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if cond():
+            return True
+        time.sleep(step_s)
+    return cond()

@@ -25,24 +25,11 @@ from companion.foxglove_bridge import topic as topic_of  # noqa: E402
 from companion.ground import GroundConfig, run_ground, serve_foxglove  # noqa: E402
 from estimator import quaternion  # noqa: E402
 from links.telemetry import SessionConfig, Telemetry, TelemetryConfig  # noqa: E402
+from companion.loopback import free_tcp_port as free_port  # noqa: E402
+from conftest import wait_for  # noqa: E402
 
 SUBPROTOCOL = "foxglove.sdk.v1"
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for(cond, timeout_s: float, step_s: float = 0.02) -> bool:
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        if cond():
-            return True
-        time.sleep(step_s)
-    return cond()
 
 
 # -- a minimal protobuf reader (wire format only: varint, fixed64, length-delimited) -----------

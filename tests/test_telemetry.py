@@ -8,7 +8,6 @@ import math
 import os
 import select
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -23,27 +22,14 @@ from companion.ground import GroundConfig, GroundView, health_summary, render_ta
 from links.telemetry import (
     SessionConfig, Telemetry, TelemetryConfig, encode, zenoh_config_json5,
 )
+from companion.loopback import free_tcp_port as free_port
+from conftest import wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def loopback(**kw) -> SessionConfig:
     return SessionConfig(multicast_scouting=False, **{"listen": ("tcp/127.0.0.1:0",), **kw})
-
-
-def wait_for(cond, timeout_s: float, step_s: float = 0.02) -> bool:
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        if cond():
-            return True
-        time.sleep(step_s)
-    return cond()
 
 
 # -- configuration ---------------------------------------------------------------------------
@@ -329,7 +315,6 @@ def test_ground_reports_a_session_that_cannot_open(capsys):
                                              multicast_scouting=False))
     assert run_ground(cfg, duration_s=0.1, out=io.StringIO()) == 1
     assert "cannot open the Zenoh session" in capsys.readouterr().err
-
 
 
 # -- discovery: scouting, nothing found, one id answered twice ---------------------------------

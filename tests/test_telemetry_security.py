@@ -11,7 +11,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import re
-import socket
 import threading
 import time
 from pathlib import Path
@@ -24,26 +23,13 @@ from certs import Cert, Pki, make_pki
 from companion.config import ConfigError, build, load_toml
 from companion.ground import GroundConfig, GroundView, ground_table
 from links.telemetry import SessionConfig, Telemetry, TelemetryConfig, open_session, resolve_session_files, zenoh_config_json5
+from companion.loopback import free_tcp_port as free_port
+from conftest import wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 DENY_WAIT_S = 1.5
 QUERY_TIMEOUT_S = 0.5
 VEHICLE = "agile/alpha"
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for(cond, timeout_s: float, step_s: float = 0.02) -> bool:
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        if cond():
-            return True
-        time.sleep(step_s)
-    return cond()
 
 
 @pytest.fixture(scope="module")
