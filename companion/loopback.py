@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from sitl.metrics import pose_errors
+from sitl.process import stop_process
 
 from .recording import EstimateRecord, read_recording
 
@@ -160,16 +161,7 @@ def _wait_for(path: Path, deadline: float, proc: subprocess.Popen, log: Path | N
         time.sleep(0.05)
 
 
-def _stop(proc: subprocess.Popen, timeout: float = 10.0) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5.0)
-
-
+STOP_GRACE_S = 10.0  # for the vehicle and the service to stop on SIGINT before they are killed
 VIRTUAL_FILE = "virtual.toml"
 
 
@@ -325,13 +317,13 @@ class Loopback:
         try:
             return self.service.wait(max(1.0, timeout))
         except subprocess.TimeoutExpired:
-            _stop(self.service)
+            stop_process(self.service, STOP_GRACE_S)
             return None
 
     def stop(self) -> None:
         for proc in (self.service, self.vehicle):
             if proc is not None:
-                _stop(proc)
+                stop_process(proc, STOP_GRACE_S)
         for log in self._logs:
             log.close()
         self._logs = []

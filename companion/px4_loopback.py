@@ -24,9 +24,10 @@ from pathlib import Path
 
 from offboard import export_csv
 from sitl import DeviceFault, Px4Bridge, Px4BridgeConfig, Px4NotFound, Px4Sitl, px4_files
+from sitl.process import stop_process
 
 from .config import CONFIG_DIR
-from .loopback import Loopback, LoopbackRun, _stop, fly, free_tcp_port, write_toml
+from .loopback import STOP_GRACE_S, Loopback, LoopbackRun, fly, free_tcp_port, write_toml
 
 PX4_DIR = Path(__file__).resolve().parents[2] / "shared" / "px4-sitl"
 """``../shared/px4-sitl`` beside the project."""
@@ -125,7 +126,7 @@ class Px4Loopback(Loopback):
 
     def stop(self) -> None:
         if self.service is not None:
-            _stop(self.service)
+            stop_process(self.service, STOP_GRACE_S)
         self.px4.stop()
         if self.bridge is not None:
             self.bridge.stop()

@@ -12,12 +12,13 @@ whose ports nobody holds, so runs can share a machine. Everything stays on 127.0
 from __future__ import annotations
 
 import os
-import signal
 import socket
 import subprocess
 import time
 from dataclasses import dataclass
 from pathlib import Path
+
+from .process import stop_process
 
 READY_LINE = "Ready for takeoff"
 """What PX4's commander prints once its preflight checks pass (EKF2 settled)."""
@@ -175,14 +176,4 @@ class Px4Sitl:
 
     def stop(self, grace_s: float = 2.0) -> int | None:
         """SIGINT, then SIGKILL after ``grace_s`` (PX4's own advice); its exit code."""
-        proc = self.proc
-        if proc is None:
-            return None
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(grace_s)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(5.0)
-        return proc.returncode
+        return None if self.proc is None else stop_process(self.proc, grace_s)
