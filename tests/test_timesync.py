@@ -222,7 +222,10 @@ def test_timesync_with_real_px4(px4, caplog):
               f"ours - PX4 estimated ms: median {np.median(estimated) * 1e3:.2f} max |.| "
               f"{np.max(np.abs(estimated)) * 1e3:.2f}; RTT ms median {h['timesync']['rtt_ms_median']:.2f} "
               f"p99 {h['timesync']['rtt_ms_p99']:.2f}; skew {h['timesync']['skew_ppm']:.0f} ppm")
-        assert abs(float(np.median(observed))) <= 2e-3, observed
+        # Behaviour, not a benchmark: our offset is PX4's own to within its RTT limit (10 ms;
+        # a missing or wrong sync is off by the boot time). Quiet runs agree to ~1-2 ms, half
+        # PX4 SITL's 4 ms clock tick (README).
+        assert abs(float(np.median(observed))) <= 0.01, observed
         assert abs(float(np.median(estimated))) <= 0.01, estimated
         assert h["timesync"]["rtt_ms_p99"] is not None and h["counters"]["timesync_answered"] > 100
         assert h["clock_source"] == "timesync"
