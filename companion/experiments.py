@@ -319,7 +319,7 @@ def run_identify_rates(args) -> tuple[dict, str]:
     (``--recording``: setpoints against estimated body rates); returns the JSON result and
     the ``[mpc]`` TOML table to store. ``sim_rate_lag`` (simulated only): the FC's setpoint lag."""
     if args.simulate == (args.recording is not None):
-        raise ValueError("identify-rates: give --simulate or --recording FILE")
+        raise ValueError("give --simulate or --recording FILE")
     t0 = time.perf_counter()
     if args.recording is not None:
         data = recorded_rates(args.recording)
