@@ -127,7 +127,7 @@ def test_line_completes(tmp_path):
 
 @needs_px4
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason="measured: the 5 m/s lap on PX4 SIH completed 1 of 4 runs; the others track "
+@pytest.mark.xfail(strict=False, reason="measured: the 5 m/s lap on PX4 SIH completed 2 of 6 runs; the others track "
                                         "within ~5 cm for 12 s, fall behind in the climbing turn (reference z 2.1 -> "
                                         "6.2 m), the MPC's dynamics gap passes max_gap and it fails safe; not yet fixed")
 def test_race_lap_slowed_completes(tmp_path):
