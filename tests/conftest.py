@@ -26,7 +26,7 @@ def px4(tmp_path):
         sitl.stop()
 
 
-def wait_for(cond, timeout_s: float, step_s: float = 0.02) -> bool:
+def wait_for(cond, timeout_s: float = 5.0, step_s: float = 0.02) -> bool:
     """Poll ``cond`` until it holds or ``timeout_s`` passed; its last value."""
     t_end = time.monotonic() + timeout_s
     while time.monotonic() < t_end:

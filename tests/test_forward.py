@@ -15,6 +15,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from links import FcLink, FcLinkConfig, ForwardConfig, Forwarder, advance_signing, enable_signing, parse_endpoint
+from conftest import wait_for
 
 KEY = hashlib.sha256(b"agile-companion forward key").digest()
 
@@ -23,15 +24,6 @@ def free_port(kind: int = socket.SOCK_DGRAM) -> int:
     with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def wait_for(predicate, timeout: float = 5.0, step: float = 0.02) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(step)
-    return predicate()
 
 
 def pack(msg, system: int = 255, component: int = 190, key: bytes | None = None) -> bytes:
@@ -295,7 +287,6 @@ def test_gcs_through_the_companion_against_the_virtual_vehicle():
     for name in ("HIGHRES_IMU", "ATTITUDE_QUATERNION", "HEARTBEAT"):
         assert gcs.counts.get(name) == accepted[name], name
     assert fwd["to_fc"] >= 1 and fwd["gcs_refused"] == 0
-
 
 
 def test_gcs_through_the_companion_against_real_px4(px4):
